@@ -1,0 +1,53 @@
+# Two set-up commands (README): `make demo` and `make test`. Both create .venv with the CPU constraints,
+# install the system packages they need, and start/stop the services their run needs.
+SHELL := /bin/bash
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed-stamp
+EXTRAS ?= sim,vlm,dev
+PYTEST_ARGS ?=
+export OMP_NUM_THREADS ?= 1
+export MKL_NUM_THREADS ?= 1
+export MUJOCO_GL ?= egl
+export RAY_AUTH_MODE ?= disabled
+export TOKENIZERS_PARALLELISM ?= false
+export HF_HUB_OFFLINE ?= 1
+
+.PHONY: venv system test test-slow lint proto proto-check demo demo-quick bench clean
+
+$(STAMP): pyproject.toml constraints/cpu.txt
+	test -x $(PY) || python3 -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -c constraints/cpu.txt -e '.[$(EXTRAS)]'
+	touch $(STAMP)
+
+venv: $(STAMP)
+
+system:
+	bash scripts/install_system_deps.sh
+
+test: venv system
+	$(PY) -m services.common.pb.generate --check
+	bash scripts/with_redis.sh $(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
+
+test-slow: venv system
+	bash scripts/with_redis.sh $(PY) -m pytest -m "slow" $(PYTEST_ARGS)
+
+lint: venv
+	$(VENV)/bin/ruff check services tests bench
+	$(VENV)/bin/mypy services/orchestrator/selection.py services/orchestrator/steerer.py services/common/settings.py
+
+proto: venv
+	$(PY) -m services.common.pb.generate
+
+proto-check: venv
+	$(PY) -m services.common.pb.generate --check
+
+demo: venv system
+	$(VENV)/bin/robocritic demo $(DEMO_ARGS)
+
+demo-quick: venv system
+	$(VENV)/bin/robocritic demo --quick $(DEMO_ARGS)
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache .mypy_cache

@@ -1,0 +1,1 @@
+"""Generated protobuf/gRPC stubs. Regenerate with `python -m services.common.pb.generate`."""

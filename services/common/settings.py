@@ -1,0 +1,182 @@
+"""The one settings object. Sources, highest priority first: explicit overrides (CLI ``--set a.b=v``),
+environment (``ROBOCRITIC_<SECTION>__<KEY>``), a YAML file, defaults.
+
+Nothing reads settings at import time: ``load_settings`` builds a ``Settings`` and callers pass it (or one
+section of it) down explicitly.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+DEFAULT_ASSETS = Path(__file__).resolve().parents[1] / "assets"
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class SteeringSettings(_Section):
+    """The paper's selection loop (N, K, horizon, execute, FPS weights) and its step deadline."""
+
+    num_samples: int = Field(100, ge=1, le=1024)
+    num_candidates: int = Field(5, ge=1, le=64)
+    horizon: int = Field(32, ge=1)
+    execute_steps: int = Field(16, ge=1)
+    gripper_dims: tuple[int, ...] = (3,)
+    gripper_weight: float = Field(0.5, ge=0.0)
+    debias: bool = False
+    deadline_s: float = Field(25.0, gt=0)
+    # Time kept back from the deadline to encode and send the reply.
+    deadline_margin_s: float = Field(0.05, ge=0)
+
+
+class PolicySettings(_Section):
+    backend: str = "diffusion"
+    path: str = str(DEFAULT_ASSETS / "policy")
+    max_batch_size: int = Field(4, ge=1)
+    batch_wait_timeout_s: float = Field(0.005, ge=0)
+    num_replicas: int = Field(1, ge=1)
+    num_cpus: float = Field(0.5, gt=0)
+    num_gpus: float = Field(0.0, ge=0)
+
+
+class WorldModelSettings(_Section):
+    backend: str = "sim"
+    path: str = ""
+    workers: int = Field(2, ge=0)
+    camera: str = "corner"
+    image_size: int = Field(128, ge=16)
+    num_replicas: int = Field(1, ge=1)
+    num_cpus: float = Field(0.5, gt=0)
+    num_gpus: float = Field(0.0, ge=0)
+    inference_steps: int = Field(10, ge=1)
+
+
+class CriticSettings(_Section):
+    backend: str = "compact"
+    path: str = str(DEFAULT_ASSETS / "critic")
+    max_batch_size: int = Field(64, ge=1)
+    batch_wait_timeout_s: float = Field(0.005, ge=0)
+    num_replicas: int = Field(1, ge=1)
+    num_cpus: float = Field(0.5, gt=0)
+    num_gpus: float = Field(0.0, ge=0)
+    max_images: int = Field(16, ge=2)
+    max_image_pixels: int = Field(1024 * 1024, ge=1)
+
+
+class OrchestratorSettings(_Section):
+    host: str = "127.0.0.1"
+    grpc_port: int = Field(50051, ge=0, le=65535)
+    max_sessions: int = Field(64, ge=1)
+    max_message_bytes: int = Field(16 * 1024 * 1024, ge=1024)
+    auth_token: str = ""
+    tls_cert: str = ""
+    tls_key: str = ""
+    record_dir: str = ""
+    session_store: str = "memory"  # "memory" or "redis"
+    redis_url: str = "redis://127.0.0.1:6379/0"
+    # Server-side caps on what a session may ask for in OpenSession.
+    max_num_samples: int = Field(256, ge=1)
+    max_num_candidates: int = Field(16, ge=1)
+    max_deadline_s: float = Field(60.0, gt=0)
+
+
+class HttpSettings(_Section):
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    auth_token: str = ""
+    max_body_bytes: int = Field(32 * 1024 * 1024, ge=1024)
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(
+        env_prefix="ROBOCRITIC_", env_nested_delimiter="__", extra="forbid", validate_default=True
+    )
+
+    steering: SteeringSettings = SteeringSettings()
+    policy: PolicySettings = PolicySettings()
+    worldmodel: WorldModelSettings = WorldModelSettings()
+    critic: CriticSettings = CriticSettings()
+    orchestrator: OrchestratorSettings = OrchestratorSettings()
+    http: HttpSettings = HttpSettings()
+
+    @field_validator("steering")
+    @classmethod
+    def _execute_within_horizon(cls, v: SteeringSettings) -> SteeringSettings:
+        if v.execute_steps > v.horizon:
+            raise ValueError(f"steering.execute_steps ({v.execute_steps}) exceeds steering.horizon ({v.horizon})")
+        if v.num_candidates > v.num_samples:
+            raise ValueError("steering.num_candidates must not exceed steering.num_samples")
+        return v
+
+
+def _parse_value(raw: str) -> Any:
+    # Scalars stay strings (pydantic coerces "100" -> int, "true" -> bool, and keeps a token "0123" a
+    # string); lists/mappings are written as YAML/JSON flow collections.
+    text = raw.strip()
+    return yaml.safe_load(text) if text[:1] in "[{" else text
+
+
+def _set_dotted(tree: dict[str, Any], dotted: str, value: Any) -> None:
+    keys = dotted.split(".")
+    node = tree
+    for k in keys[:-1]:
+        node = node.setdefault(k, {})
+        if not isinstance(node, dict):
+            raise ValueError(f"override {dotted!r}: {k!r} is not a section")
+    node[keys[-1]] = value
+
+
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """``["policy.backend=diffusion", "steering.num_samples=10"]`` -> nested dict (values parsed as YAML)."""
+    tree: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"override {item!r} must look like section.key=value")
+        key, raw = item.split("=", 1)
+        _set_dotted(tree, key.strip(), _parse_value(raw))
+    return tree
+
+
+def _merge(base: dict[str, Any], top: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in top.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _env_tree(environ: dict[str, str]) -> dict[str, Any]:
+    tree: dict[str, Any] = {}
+    for name, raw in environ.items():
+        if name.startswith("ROBOCRITIC_") and "__" in name:
+            dotted = name[len("ROBOCRITIC_") :].lower().replace("__", ".")
+            _set_dotted(tree, dotted, _parse_value(raw))
+    return tree
+
+
+def load_settings(
+    path: str | Path | None = None,
+    overrides: list[str] | dict[str, Any] | None = None,
+    environ: dict[str, str] | None = None,
+) -> Settings:
+    tree: dict[str, Any] = {}
+    if path:
+        p = Path(path)
+        if not p.is_file():
+            raise FileNotFoundError(f"settings file not found: {p}")
+        loaded = yaml.safe_load(p.read_text()) or {}
+        if not isinstance(loaded, dict):
+            raise ValueError(f"settings file {p} must hold a mapping at the top level")
+        tree = loaded
+    tree = _merge(tree, _env_tree(dict(os.environ if environ is None else environ)))
+    if overrides:
+        tree = _merge(tree, overrides if isinstance(overrides, dict) else parse_overrides(overrides))
+    # model_validate (not __init__) so BaseSettings does not read the environment a second time.
+    return Settings.model_validate(tree)

@@ -1,0 +1,216 @@
+"""The steering step: sample N -> FPS to K -> predict terminal frames -> pairwise tournament -> winner.
+
+Pure async logic (numpy + asyncio): no ray, grpc, fastapi or torch. The three models come in through their
+one-verb interfaces; each may be sync (run on its own single worker thread, which also keeps MuJoCo/GL and
+torch state on one thread) or ``async def`` (awaited directly, e.g. a Ray Serve handle adapter).
+
+Deadline rule: a step always answers within its deadline. The policy's N samples come first; if the world
+model or critic is late, fails, or returns malformed output, the step returns the base-policy draw
+(candidate 0, an i.i.d. sample) flagged ``fallback`` with a reason code (``critic_deadline``,
+``world_model_error``, ...) and a detail message. Only a policy that cannot answer at
+all makes the step fail (``StepFailed``): there is then no action to fall back to.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import inspect
+import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+
+from services.common.types import Observation
+from services.critic.interface import Critic
+from services.orchestrator.selection import (
+    TournamentResult,
+    all_pairs,
+    dimension_weights,
+    farthest_point_sample,
+    pairwise_from_probs,
+    tournament,
+)
+from services.policy.interface import Policy
+from services.worldmodel.interface import WorldModel
+
+
+class StepFailed(RuntimeError):
+    """The base policy could not produce a sample within the deadline; ``kind`` is "deadline" or "error"."""
+
+    def __init__(self, kind: str, message: str) -> None:
+        super().__init__(message)
+        self.kind = kind
+
+
+@dataclass(frozen=True)
+class StepOptions:
+    steering: bool = True
+    num_samples: int = 100
+    num_candidates: int = 5
+    execute_steps: int = 16
+    deadline_s: float = 25.0
+    deadline_margin_s: float = 0.05
+    debias: bool = False
+    gripper_dims: tuple[int, ...] = (3,)
+    gripper_weight: float = 0.5
+
+    @classmethod
+    def from_settings(cls, s: Any) -> StepOptions:
+        return cls(
+            num_samples=s.num_samples,
+            num_candidates=s.num_candidates,
+            execute_steps=s.execute_steps,
+            deadline_s=s.deadline_s,
+            deadline_margin_s=s.deadline_margin_s,
+            debias=s.debias,
+            gripper_dims=tuple(s.gripper_dims),
+            gripper_weight=s.gripper_weight,
+        )
+
+    def with_(self, **changes: Any) -> StepOptions:
+        return replace(self, **changes)
+
+
+@dataclass(frozen=True)
+class StepResult:
+    actions: np.ndarray  # [H, D] the chunk to execute (its first execute_steps)
+    execute_steps: int
+    chosen_index: int  # index among the K candidates (0 = the base draw)
+    fallback: bool
+    fallback_reason: str  # snake_case code: "<stage>_deadline", "<stage>_error", "no_models"; "" otherwise
+    timings_ms: dict[str, float]
+    candidate_indices: np.ndarray | None = None  # [K] indices into the N samples
+    candidates: np.ndarray | None = None  # [K, H, D]
+    frames: np.ndarray | None = None  # [K, h, w, 3] predicted terminal frames
+    result: TournamentResult | None = None
+    fallback_detail: str = ""  # human-readable cause (exception text), never a traceback
+
+
+class _Stage:
+    """Tracks which stage a step is in, so a deadline names the model that was late."""
+
+    def __init__(self) -> None:
+        self.name = "policy"
+
+
+class Steerer:
+    def __init__(
+        self,
+        policy: Policy,
+        worldmodel: WorldModel | None,
+        critic: Critic | None,
+        options: StepOptions | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.policy, self.worldmodel, self.critic = policy, worldmodel, critic
+        self.options = options or StepOptions()
+        self._clock = clock
+        self._executors: dict[str, ThreadPoolExecutor] = {}
+
+    async def step(self, obs: Observation, options: StepOptions | None = None) -> StepResult:
+        opt = options or self.options
+        t0 = self._clock()
+        deadline = t0 + opt.deadline_s - opt.deadline_margin_s
+        timings: dict[str, float] = {}
+        n = opt.num_samples if opt.steering else 1
+        samples = await self._sample(obs, n, deadline, timings)
+        if not opt.steering:
+            return self._finish(t0, timings, samples[0], opt, chosen=0, fallback=False, reason="")
+        if self.worldmodel is None or self.critic is None:
+            return self._finish(t0, timings, samples[0], opt, 0, True, "no_models",
+                                detail="no world model or critic configured")
+
+        t = self._clock()
+        weights = dimension_weights(samples.shape[2], opt.gripper_dims, opt.gripper_weight)
+        idx = farthest_point_sample(samples, opt.num_candidates, weights)
+        cands = samples[idx]
+        timings["fps"] = (self._clock() - t) * 1e3
+
+        stage = _Stage()
+        try:
+            frames, result = await asyncio.wait_for(
+                self._select(obs, cands, opt, stage, timings), timeout=max(0.0, deadline - self._clock())
+            )
+        except TimeoutError:
+            return self._finish(t0, timings, cands[0], opt, 0, True, f"{stage.name}_deadline",
+                                detail=f"{stage.name} did not answer within the step deadline", idx=idx, cands=cands)
+        except Exception as exc:  # a model failure must never stall or crash the robot's step
+            return self._finish(t0, timings, cands[0], opt, 0, True, f"{stage.name}_error",
+                                detail=f"{type(exc).__name__}: {exc}"[:300], idx=idx, cands=cands)
+        return self._finish(t0, timings, cands[result.winner], opt, result.winner, False, "",
+                            idx=idx, cands=cands, frames=frames, result=result)
+
+    async def _sample(self, obs: Observation, n: int, deadline: float, timings: dict[str, float]) -> np.ndarray:
+        t = self._clock()
+        try:
+            out = await asyncio.wait_for(
+                self._call("policy", self.policy.sample, obs, n), timeout=max(0.0, deadline - t)
+            )
+        except TimeoutError as exc:
+            raise StepFailed("deadline", "policy did not answer within the step deadline") from exc
+        except Exception as exc:
+            raise StepFailed("error", f"policy failed: {type(exc).__name__}: {exc}") from exc
+        timings["policy"] = (self._clock() - t) * 1e3
+        samples = np.asarray(out)
+        if samples.ndim != 3 or samples.shape[0] != n or not np.all(np.isfinite(samples)):
+            raise StepFailed("error", f"policy returned malformed samples of shape {samples.shape}")
+        return samples
+
+    async def _select(
+        self, obs: Observation, cands: np.ndarray, opt: StepOptions, stage: _Stage, timings: dict[str, float]
+    ) -> tuple[np.ndarray, TournamentResult]:
+        k = len(cands)
+        stage.name = "world_model"
+        t = self._clock()
+        frames = np.asarray(await self._call("world_model", self.worldmodel.predict, obs, cands))  # type: ignore[union-attr]
+        timings["world_model"] = (self._clock() - t) * 1e3
+        if frames.ndim != 4 or frames.shape[0] != k or frames.shape[3] != 3 or frames.dtype != np.uint8:
+            raise ValueError(f"world model returned frames of shape {frames.shape} dtype {frames.dtype}")
+
+        stage.name = "critic"
+        t = self._clock()
+        i, j = all_pairs(k)
+        if k == 1:
+            result = tournament(np.full((1, 1), 0.5))
+        else:
+            a, b = (np.concatenate([i, j]), np.concatenate([j, i])) if opt.debias else (i, j)
+            probs = np.asarray(
+                await self._call("critic", self.critic.compare, obs.task, frames[a], frames[b]),  # type: ignore[union-attr]
+                dtype=np.float64,
+            ).reshape(-1)
+            if probs.shape != a.shape:
+                raise ValueError(f"critic returned {probs.shape[0]} probabilities for {len(a)} pairs")
+            swapped = probs[len(i):] if opt.debias else None
+            result = tournament(pairwise_from_probs(k, probs[: len(i)], swapped))
+        timings["critic"] = (self._clock() - t) * 1e3
+        return frames, result
+
+    async def _call(self, name: str, fn: Callable[..., Any], *args: Any) -> Any:
+        if inspect.iscoroutinefunction(fn):
+            return await fn(*args)
+        pool = self._executors.get(name)
+        if pool is None:
+            pool = self._executors[name] = ThreadPoolExecutor(1, thread_name_prefix=f"steer-{name}")
+        out = await asyncio.get_running_loop().run_in_executor(pool, lambda: fn(*args))
+        return await out if inspect.isawaitable(out) else out
+
+    def _finish(
+        self, t0: float, timings: dict[str, float], chunk: np.ndarray, opt: StepOptions, chosen: int,
+        fallback: bool, reason: str, detail: str = "", idx: np.ndarray | None = None, cands: np.ndarray | None = None,
+        frames: np.ndarray | None = None, result: TournamentResult | None = None,
+    ) -> StepResult:
+        timings["total"] = (self._clock() - t0) * 1e3
+        return StepResult(
+            actions=np.asarray(chunk, dtype=np.float32), execute_steps=min(opt.execute_steps, chunk.shape[0]),
+            chosen_index=chosen, fallback=fallback, fallback_reason=reason, fallback_detail=detail,
+            timings_ms=dict(timings),
+            candidate_indices=idx, candidates=cands, frames=frames, result=result,
+        )
+
+    def close(self) -> None:
+        for pool in self._executors.values():
+            pool.shutdown(wait=False, cancel_futures=True)
+        self._executors.clear()

@@ -1,0 +1,165 @@
+import asyncio
+import time
+
+import numpy as np
+import pytest
+
+from services.common.types import Observation
+from services.orchestrator.steerer import Steerer, StepFailed, StepOptions
+
+H, D, K = 8, 4, 5
+
+
+class ScalarPolicy:
+    """Sample i's chunk is constant ``value_i``; candidate quality is that value."""
+
+    def __init__(self, seed=0):
+        self.rng = np.random.default_rng(seed)
+        self.calls = []
+
+    def sample(self, obs, n):
+        self.calls.append(n)
+        v = self.rng.uniform(-1, 1, size=n)
+        return np.repeat(v[:, None, None], H, 1).repeat(D, 2).astype(np.float32)
+
+
+class EncodeWorldModel:
+    """Terminal frame encodes the chunk's value in its pixels, so a critic can read it back."""
+
+    def predict(self, obs, cands):
+        v = ((cands[:, 0, 0] + 1) * 127.5).astype(np.uint8)
+        return np.repeat(v[:, None, None, None], 4, 1).repeat(4, 2).repeat(3, 3)
+
+
+class ValueCritic:
+    def __init__(self, delay=0.0, fail=False, bias=0.0, scale=10.0):
+        self.delay, self.fail, self.bias, self.scale, self.calls = delay, fail, bias, scale, 0
+
+    def compare(self, task, a, b):
+        self.calls += 1
+        if self.delay:
+            time.sleep(self.delay)
+        if self.fail:
+            raise RuntimeError("critic replica died")
+        diff = b[:, 0, 0, 0].astype(float) - a[:, 0, 0, 0].astype(float)
+        return np.clip(1 / (1 + np.exp(-diff / self.scale)) + self.bias, 0, 1)
+
+
+class AsyncValueCritic(ValueCritic):
+    async def compare(self, task, a, b):
+        await asyncio.sleep(self.delay)
+        return ValueCritic(bias=self.bias).compare(task, a, b)
+
+
+OBS = Observation(task="push", state=np.zeros((2, 39), np.float32))
+
+
+def run(coro):
+    return asyncio.run(coro)
+
+
+def test_step_picks_the_best_candidate_and_reports_everything():
+    st = Steerer(ScalarPolicy(), EncodeWorldModel(), ValueCritic(), StepOptions(num_samples=50, num_candidates=K))
+    res = run(st.step(OBS))
+    assert not res.fallback and res.fallback_reason == ""
+    values = res.candidates[:, 0, 0]
+    assert res.chosen_index == int(np.argmax(values))
+    np.testing.assert_array_equal(res.actions, res.candidates[res.chosen_index])
+    assert res.actions.shape == (H, D) and res.execute_steps == H  # execute_steps capped at the horizon
+    assert res.frames.shape == (K, 4, 4, 3) and res.result.votes.sum() == K * (K - 1) / 2
+    assert {"policy", "fps", "world_model", "critic", "total"} <= set(res.timings_ms)
+    assert res.candidate_indices[0] == 0
+    st.close()
+
+
+def test_steering_off_returns_one_base_sample():
+    pol = ScalarPolicy()
+    critic = ValueCritic()
+    st = Steerer(pol, EncodeWorldModel(), critic)
+    res = run(st.step(OBS, StepOptions(steering=False)))
+    assert pol.calls == [1] and critic.calls == 0 and not res.fallback and res.candidates is None
+
+
+@pytest.mark.parametrize("critic", [ValueCritic(delay=1.0), AsyncValueCritic(delay=1.0)])
+def test_slow_critic_falls_back_within_deadline(critic):
+    st = Steerer(ScalarPolicy(), EncodeWorldModel(), critic, StepOptions(num_samples=20, deadline_s=0.3,
+                                                                         deadline_margin_s=0.02))
+    t = time.monotonic()
+    res = run(st.step(OBS))
+    elapsed = time.monotonic() - t
+    assert res.fallback and res.fallback_reason == "critic_deadline"
+    assert elapsed < 0.3 + 0.05
+    np.testing.assert_array_equal(res.actions, res.candidates[0])  # the base draw
+    assert res.chosen_index == 0
+    st.close()
+
+
+def test_failing_critic_falls_back_with_reason():
+    st = Steerer(ScalarPolicy(), EncodeWorldModel(), ValueCritic(fail=True))
+    res = run(st.step(OBS))
+    assert res.fallback and res.fallback_reason == "critic_error"
+    assert res.fallback_detail == "RuntimeError: critic replica died"
+
+
+def test_slow_world_model_and_malformed_outputs_fall_back():
+    class SlowWM(EncodeWorldModel):
+        async def predict(self, obs, cands):
+            await asyncio.sleep(5)
+
+    class BadWM(EncodeWorldModel):
+        def predict(self, obs, cands):
+            return np.zeros((len(cands), 4, 4, 3), np.float32)  # wrong dtype
+
+    class BadCritic(ValueCritic):
+        def compare(self, task, a, b):
+            return np.full(len(a) + 1, 0.5)
+
+    opts = StepOptions(num_samples=10, deadline_s=0.2)
+    assert run(Steerer(ScalarPolicy(), SlowWM(), ValueCritic(), opts).step(OBS)).fallback_reason == "world_model_deadline"
+    assert run(Steerer(ScalarPolicy(), BadWM(), ValueCritic(), opts).step(OBS)).fallback_reason == "world_model_error"
+    assert run(Steerer(ScalarPolicy(), EncodeWorldModel(), BadCritic(), opts).step(OBS)).fallback_reason == "critic_error"
+
+
+def test_missing_models_fall_back_and_broken_policy_fails():
+    res = run(Steerer(ScalarPolicy(), None, None).step(OBS))
+    assert res.fallback and res.fallback_reason == "no_models"
+
+    class DeadPolicy:
+        def sample(self, obs, n):
+            raise OSError("gone")
+
+    class SlowPolicy:
+        async def sample(self, obs, n):
+            await asyncio.sleep(5)
+
+    with pytest.raises(StepFailed) as e:
+        run(Steerer(DeadPolicy(), EncodeWorldModel(), ValueCritic()).step(OBS))
+    assert e.value.kind == "error"
+    with pytest.raises(StepFailed) as e:
+        run(Steerer(SlowPolicy(), EncodeWorldModel(), ValueCritic()).step(OBS, StepOptions(deadline_s=0.1)))
+    assert e.value.kind == "deadline"
+
+
+def test_debias_asks_both_orders_and_undoes_position_bias():
+    opts = StepOptions(num_samples=40, num_candidates=K)
+    biased_wrong = 0
+    for seed in range(8):
+        critic = ValueCritic(bias=0.3, scale=100.0)
+        biased = run(Steerer(ScalarPolicy(seed), EncodeWorldModel(), critic, opts).step(OBS))
+        fair = run(Steerer(ScalarPolicy(seed), EncodeWorldModel(), critic, opts.with_(debias=True)).step(OBS))
+        best = int(np.argmax(fair.candidates[:, 0, 0]))
+        assert fair.chosen_index == best
+        biased_wrong += biased.chosen_index != best
+    assert biased_wrong >= 4  # the position bias really does mislead the plain tournament
+
+
+def test_debias_doubles_the_pairs_in_one_critic_call():
+    seen = []
+
+    class CountingCritic(ValueCritic):
+        def compare(self, task, a, b):
+            seen.append(len(a))
+            return super().compare(task, a, b)
+
+    run(Steerer(ScalarPolicy(), EncodeWorldModel(), CountingCritic(), StepOptions(debias=True)).step(OBS))
+    assert seen == [2 * K * (K - 1) // 2]
