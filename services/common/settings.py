@@ -50,7 +50,8 @@ class PolicySettings(_Section):
 class WorldModelSettings(_Section):
     backend: str = "sim"
     path: str = ""
-    workers: int = Field(2, ge=0)
+    # Simulator worker processes for the K candidates; 0 = in process (best on 2 cores, measured).
+    workers: int = Field(0, ge=0)
     camera: str = "corner"
     image_size: int = Field(128, ge=16)
     num_replicas: int = Field(1, ge=1)

@@ -1,0 +1,228 @@
+"""``SimEnv``: one Meta-World env pinned to one initial condition, with exact snapshots and upright frames.
+
+Snapshot format (version 1), one flat float64 vector so it can travel as a typed tensor (no pickle)::
+
+    [0] MAGIC  [1] VERSION  [2] header length (= 12)  [3] ic  [4] crc32(task name)
+    [5] n_mj (MuJoCo mjSTATE_INTEGRATION size)  [6] curr_path_length  [7] _did_see_sim_exception
+    [8] has _last_stable_obs  [9] len(_prev_obs)  [10] len(_last_stable_obs)  [11] reserved (0)
+    then: mj state [n_mj] | _prev_obs | _last_stable_obs (zeros when absent)
+
+MuJoCo's integration state alone is not enough: Meta-World keeps a step counter and the previous
+observation (the obs frame-stacks it) in Python, and returns the cached ``_last_stable_obs`` after a
+simulator instability. Meta-World's own ``get_env_state``/``set_env_state`` miss the mocap target and
+are not exact. All values are float64-exact (ints < 2**53), so restore is bit-exact.
+
+Episode length: the raw MT1 env raises ``ValueError`` once ``curr_path_length`` reaches
+``max_path_length`` (500 at 80 Hz = 6.25 s). Our episodes (<= 200 steps) plus a 32-step look-ahead stay
+well below; pass ``max_path_length`` to lift the limit for longer experiments.
+
+Threads: the first ``render()`` creates the GL context, which belongs to the calling thread; renders
+from another thread come back silently black, so they raise here instead. Create and use a ``SimEnv``
+in one thread (the world-model pool does this per worker process).
+"""
+
+from __future__ import annotations
+
+import threading
+import zlib
+from dataclasses import dataclass
+from typing import Any
+
+import mujoco  # services/sim/__init__.py has already set MUJOCO_GL: the package runs first
+import numpy as np
+
+from services.sim.tasks import benchmark, metaworld_task, split_ic
+
+STATE_DIM = 39
+ACTION_DIM = 4
+
+SNAPSHOT_MAGIC = float(0x524F4253)  # "ROBS"
+SNAPSHOT_VERSION = 1
+_HEADER_LEN = 12
+_SPEC = mujoco.mjtState.mjSTATE_INTEGRATION
+
+
+def task_fingerprint(task: str) -> int:
+    return zlib.crc32(task.encode("utf-8"))
+
+
+@dataclass(frozen=True)
+class SnapshotHeader:
+    version: int
+    ic: int
+    task_crc: int
+    path_length: int
+
+    def matches(self, task: str) -> bool:
+        return self.task_crc == task_fingerprint(task)
+
+
+def read_snapshot_header(arr: np.ndarray) -> SnapshotHeader:
+    """Validates the header of a packed snapshot and returns what it says (no env needed)."""
+    a = np.asarray(arr)
+    if a.ndim != 1 or a.dtype != np.float64 or a.size < _HEADER_LEN:
+        raise ValueError(f"not a sim snapshot: dtype {a.dtype}, shape {a.shape}")
+    if a[0] != SNAPSHOT_MAGIC:
+        raise ValueError("not a sim snapshot: bad magic")
+    if int(a[1]) != SNAPSHOT_VERSION or int(a[2]) != _HEADER_LEN:
+        raise ValueError(f"unsupported sim snapshot version {a[1]!r}")
+    n_mj, n_prev, n_last = int(a[5]), int(a[9]), int(a[10])
+    if a.size != _HEADER_LEN + n_mj + n_prev + n_last:
+        raise ValueError(f"sim snapshot length {a.size} does not match its header")
+    return SnapshotHeader(version=int(a[1]), ic=int(a[3]), task_crc=int(a[4]), path_length=int(a[6]))
+
+
+def is_corner_camera(camera: str) -> bool:
+    return camera.startswith("corner")
+
+
+class SimEnv:
+    """A raw ``metaworld.MT1`` env (no gymnasium wrappers) with every ``reset()`` at initial condition ``ic``.
+
+    ``flip`` rotates frames by 180 degrees; by default only for the ``corner*`` cameras, which render
+    upside down in Meta-World.
+    """
+
+    def __init__(
+        self,
+        task: str,
+        ic: int,
+        camera: str = "corner",
+        size: int = 128,
+        *,
+        flip: bool | None = None,
+        max_path_length: int | None = None,
+    ) -> None:
+        mt_task = metaworld_task(task, ic)
+        cls = benchmark(task, split_ic(ic)[0]).train_classes[task]
+        self.task, self.ic, self.camera, self.size = task, int(ic), camera, int(size)
+        self.flip = is_corner_camera(camera) if flip is None else bool(flip)
+        self._env = cls(render_mode="rgb_array", width=self.size, height=self.size, camera_name=camera)
+        # Shadows and multisampling dominate render time (~100 ms -> ~12-15 ms a frame); they must be
+        # off before the first render creates the GL buffers. Toggling mjRND_SHADOW later blackens frames.
+        self._env.model.vis.quality.shadowsize = 0
+        self._env.model.vis.quality.offsamples = 0
+        if max_path_length is not None:
+            self._env.max_path_length = int(max_path_length)
+        self._env.set_task(mt_task)
+        self._crc = task_fingerprint(task)
+        self._n_mj = mujoco.mj_stateSize(self._env.model, _SPEC)
+        self._mj_buf = np.empty(self._n_mj, dtype=np.float64)
+        self._render_thread: int | None = None
+        self._was_reset = False
+        self._closed = False
+
+    def set_initial_condition(self, ic: int) -> None:
+        """Re-pins the env to another ic of the same task (much cheaper than a new env: no model
+        compile, the GL context is kept). Takes effect at the next ``reset()``."""
+        self._env.set_task(metaworld_task(self.task, ic))
+        self.ic = int(ic)
+        self._was_reset = False
+
+    @property
+    def raw(self) -> Any:
+        """The underlying Meta-World env, for read-only inspection."""
+        return self._env
+
+    @property
+    def dt(self) -> float:
+        return float(self._env.model.opt.timestep * self._env.frame_skip)
+
+    @property
+    def path_length(self) -> int:
+        return int(self._env.curr_path_length)
+
+    @property
+    def max_path_length(self) -> int:
+        return int(self._env.max_path_length)
+
+    def reset(self) -> np.ndarray:
+        obs, _ = self._env.reset()
+        self._was_reset = True
+        return np.asarray(obs, dtype=np.float64).copy()
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, dict[str, Any]]:
+        """One 80 Hz control step. Actions are clipped to the [-1, 1] action space (the raw env clips
+        only the xyz part; an unclipped gripper command would overdrive the fingers)."""
+        a = np.clip(np.asarray(action, dtype=np.float64).reshape(ACTION_DIM), -1.0, 1.0)
+        obs, reward, _terminated, _truncated, info = self._env.step(a)
+        return np.asarray(obs, dtype=np.float64).copy(), float(reward), bool(info["success"]), info
+
+    def render(self) -> np.ndarray:
+        me = threading.get_ident()
+        if self._render_thread is None:
+            self._render_thread = me
+        elif self._render_thread != me:
+            raise RuntimeError(
+                "SimEnv.render() called from a thread other than the one that first rendered: "
+                "the MuJoCo GL context belongs to that thread and the frame would be black"
+            )
+        frame = self._env.render()
+        if self.flip:
+            frame = frame[::-1, ::-1]
+        return np.ascontiguousarray(frame, dtype=np.uint8)
+
+    def snapshot(self) -> np.ndarray:
+        env = self._env
+        mujoco.mj_getState(env.model, env.data, self._mj_buf, _SPEC)
+        prev = np.asarray(env._prev_obs, dtype=np.float64).ravel()
+        last = env._last_stable_obs
+        last = np.zeros(0) if last is None else np.asarray(last, dtype=np.float64).ravel()
+        header = np.array(
+            [
+                SNAPSHOT_MAGIC,
+                SNAPSHOT_VERSION,
+                _HEADER_LEN,
+                self.ic,
+                self._crc,
+                self._n_mj,
+                env.curr_path_length,
+                float(bool(env._did_see_sim_exception)),
+                float(env._last_stable_obs is not None),
+                prev.size,
+                last.size,
+                0.0,
+            ],
+            dtype=np.float64,
+        )
+        return np.concatenate([header, self._mj_buf, prev, last])
+
+    def restore(self, arr: np.ndarray) -> None:
+        """Puts the env back exactly into a state from ``snapshot()`` of an env of the same task and ic."""
+        head = read_snapshot_header(arr)
+        if head.task_crc != self._crc or head.ic != self.ic:
+            raise ValueError(f"snapshot is from another task or ic (ic {head.ic}), this env is {self.task} ic {self.ic}")
+        a = np.asarray(arr)
+        n_mj, n_prev, n_last = int(a[5]), int(a[9]), int(a[10])
+        if n_mj != self._n_mj:
+            raise ValueError(f"snapshot MuJoCo state size {n_mj} != model's {self._n_mj}")
+        o = _HEADER_LEN
+        mj = np.ascontiguousarray(a[o : o + n_mj])
+        prev = a[o + n_mj : o + n_mj + n_prev].copy()
+        last = a[o + n_mj + n_prev : o + n_mj + n_prev + n_last].copy()
+        if not self._was_reset:
+            # reset() sets the goal and the reward's reference positions, which live in Python, not in
+            # the MuJoCo state; a fresh env must have them before a snapshot can be replayed in it.
+            self.reset()
+        env = self._env
+        mujoco.mj_setState(env.model, env.data, mj, _SPEC)
+        # Derived quantities (site/body positions) feed the observation and the renderer; mj_forward
+        # recomputes them but also rewrites the solver warm start, so the state is set once more.
+        mujoco.mj_forward(env.model, env.data)
+        mujoco.mj_setState(env.model, env.data, mj, _SPEC)
+        env.curr_path_length = int(a[6])
+        env._did_see_sim_exception = bool(a[7])
+        env._prev_obs = prev
+        env._last_stable_obs = last if a[8] else None
+
+    def close(self) -> None:
+        # Freeing the GL context explicitly avoids EGL errors from __del__ at interpreter exit.
+        if not self._closed:
+            self._closed = True
+            self._env.close()
+
+    def __enter__(self) -> SimEnv:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

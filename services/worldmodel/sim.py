@@ -1,0 +1,79 @@
+"""``SimWorldModel``: the simulator itself as the world model (the CPU default on Meta-World).
+
+Where it branches from: ``obs.task`` names the task and ``obs.extras["sim_state"]`` carries the packed
+float64 snapshot of ``SimEnv.snapshot()``, whose header holds the initial-condition id ``ic`` (needed
+because the goal and the reward's reference positions are set at reset, outside the MuJoCo state) and a
+checksum of the task name, checked against ``obs.task``. No other extras are read.
+
+Each candidate chunk ``[H, 4]`` is executed in full from that state, so the frame shows ``x_{t+H}``, not
+the state after the ``execute_steps`` the robot will actually run.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from services.common.types import Observation
+from services.sim.env import read_snapshot_header
+from services.sim.pool import ChunkOutcomes, EnvPool
+
+SIM_STATE_KEY = "sim_state"
+
+
+class SimWorldModel:
+    """``workers`` spawned processes roll the K candidates in parallel (0: in this process, on one
+    dedicated thread). Synchronous and thread-safe; async callers run it in an executor. Close it (or use
+    it as a context manager) to stop the workers."""
+
+    def __init__(
+        self,
+        *,
+        camera: str = "corner",
+        size: int = 128,
+        workers: int = 2,
+        cache_size: int = 8,
+        max_path_length: int | None = None,
+        timeout_s: float = 120.0,
+    ) -> None:
+        self.camera, self.size = camera, int(size)
+        self._pool = EnvPool(
+            workers,
+            camera=camera,
+            size=size,
+            cache_size=cache_size,
+            max_path_length=max_path_length,
+            timeout_s=timeout_s,
+        )
+
+    @property
+    def workers(self) -> int:
+        return self._pool.workers
+
+    def predict(self, obs: Observation, candidates: np.ndarray) -> np.ndarray:
+        """Terminal frames ``[K, size, size, 3]`` uint8, one per candidate chunk."""
+        return self.predict_outcomes(obs, candidates).frames
+
+    def predict_outcomes(self, obs: Observation, candidates: np.ndarray) -> ChunkOutcomes:
+        """Terminal frames plus, per candidate, success at any step, the last reward and a progress score:
+        the ground truth an oracle selector ranks by (``ChunkOutcomes.oracle_order``)."""
+        snapshot = obs.extras.get(SIM_STATE_KEY) if obs.extras else None
+        if snapshot is None:
+            raise ValueError(f"SimWorldModel needs obs.extras[{SIM_STATE_KEY!r}] (a SimEnv snapshot)")
+        snapshot = np.asarray(snapshot)
+        head = read_snapshot_header(snapshot)
+        if not head.matches(obs.task):
+            raise ValueError(f"obs.extras[{SIM_STATE_KEY!r}] was not taken in task {obs.task!r}")
+        return self._pool.rollout(obs.task, head.ic, snapshot, candidates)
+
+    def warmup(self, task: str, ics: int | list[int]) -> None:
+        """Pre-builds the envs for these initial conditions in every worker (first use costs seconds)."""
+        self._pool.warmup(task, ics)
+
+    def close(self) -> None:
+        self._pool.close()
+
+    def __enter__(self) -> SimWorldModel:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
