@@ -16,3 +16,12 @@ class Critic(Protocol):
     """
 
     def compare(self, task: str, frames_a: np.ndarray, frames_b: np.ndarray) -> np.ndarray: ...
+
+
+@runtime_checkable
+class IndexedCritic(Critic, Protocol):
+    """Optional extension: ``compare_set(task, frames [K,h,w,3], a_idx [P], b_idx [P]) -> [P]`` with
+    ``P(frames[b_idx[p]] better than frames[a_idx[p]])``. The steering core prefers it: each of the K frames
+    travels and is encoded once instead of once per pair it appears in (2 * C(K,2) / K = K - 1 times)."""
+
+    def compare_set(self, task: str, frames: np.ndarray, a_idx: np.ndarray, b_idx: np.ndarray) -> np.ndarray: ...

@@ -96,6 +96,18 @@ class _Stage:
         self.name = "policy"
 
 
+def _check_frames(frames: Any, k: int, opaque_ok: bool) -> Any:
+    """Terminal frames must be ``[K, h, w, 3]`` uint8. A non-array (e.g. a Ray object reference that the
+    critic resolves on its own replica, so frames cross the network once) passes through untouched when
+    the critic takes frames by index (``compare_set``)."""
+    if not isinstance(frames, np.ndarray) and opaque_ok:
+        return frames
+    f = np.asarray(frames)
+    if f.ndim != 4 or f.shape[0] != k or f.shape[3] != 3 or f.dtype != np.uint8:
+        raise ValueError(f"world model returned frames of shape {f.shape} dtype {f.dtype}")
+    return f
+
+
 class Steerer:
     def __init__(
         self,
@@ -165,10 +177,9 @@ class Steerer:
         k = len(cands)
         stage.name = "world_model"
         t = self._clock()
-        frames = np.asarray(await self._call("world_model", self.worldmodel.predict, obs, cands))  # type: ignore[union-attr]
+        frames = await self._call("world_model", self.worldmodel.predict, obs, cands)  # type: ignore[union-attr]
         timings["world_model"] = (self._clock() - t) * 1e3
-        if frames.ndim != 4 or frames.shape[0] != k or frames.shape[3] != 3 or frames.dtype != np.uint8:
-            raise ValueError(f"world model returned frames of shape {frames.shape} dtype {frames.dtype}")
+        frames = _check_frames(frames, k, opaque_ok=hasattr(self.critic, "compare_set"))
 
         stage.name = "critic"
         t = self._clock()
@@ -177,10 +188,11 @@ class Steerer:
             result = tournament(np.full((1, 1), 0.5))
         else:
             a, b = (np.concatenate([i, j]), np.concatenate([j, i])) if opt.debias else (i, j)
-            probs = np.asarray(
-                await self._call("critic", self.critic.compare, obs.task, frames[a], frames[b]),  # type: ignore[union-attr]
-                dtype=np.float64,
-            ).reshape(-1)
+            if hasattr(self.critic, "compare_set"):  # each frame sent/encoded once, pairs by index
+                answer = await self._call("critic", self.critic.compare_set, obs.task, frames, a, b)
+            else:
+                answer = await self._call("critic", self.critic.compare, obs.task, frames[a], frames[b])  # type: ignore[union-attr]
+            probs = np.asarray(answer, dtype=np.float64).reshape(-1)
             if probs.shape != a.shape:
                 raise ValueError(f"critic returned {probs.shape[0]} probabilities for {len(a)} pairs")
             swapped = probs[len(i):] if opt.debias else None

@@ -163,3 +163,33 @@ def test_debias_doubles_the_pairs_in_one_critic_call():
 
     run(Steerer(ScalarPolicy(), EncodeWorldModel(), CountingCritic(), StepOptions(debias=True)).step(OBS))
     assert seen == [2 * K * (K - 1) // 2]
+
+
+def test_indexed_critic_gets_each_frame_once_and_opaque_frames_pass_through():
+    class Ref:
+        """Stands in for an unresolved object reference: no array interface."""
+
+        def __init__(self, frames):
+            self._frames = frames
+
+    class RefWM(EncodeWorldModel):
+        def predict(self, obs, cands):
+            return Ref(super().predict(obs, cands))
+
+    class IndexedCritic(ValueCritic):
+        def __init__(self):
+            super().__init__()
+            self.seen = []
+
+        def compare_set(self, task, frames, a, b):
+            self.seen.append((len(frames._frames), len(a)))
+            f = frames._frames
+            return self.compare(task, f[a], f[b])
+
+    critic = IndexedCritic()
+    res = run(Steerer(ScalarPolicy(), RefWM(), critic, StepOptions(num_samples=30)).step(OBS))
+    assert not res.fallback and critic.seen == [(K, K * (K - 1) // 2)]
+    assert res.chosen_index == int(np.argmax(res.candidates[:, 0, 0]))
+    # A plain critic cannot take an opaque reference: the step falls back instead of crashing.
+    res = run(Steerer(ScalarPolicy(), RefWM(), ValueCritic(), StepOptions(num_samples=30)).step(OBS))
+    assert res.fallback and res.fallback_reason == "world_model_error"
