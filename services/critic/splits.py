@@ -1,0 +1,193 @@
+"""Initial-condition splits and the full pair pipeline (train / val / test / OOD / unseen tasks).
+
+PURE: numpy + stdlib only. Everything is split by **initial condition** ``(task, ic)``: all rollouts of
+one IC (and every pair built from them, S-S, S-F and branch pairs alike) fall on one side, so a held-out
+accuracy is never measured on a start the critic has seen.
+
+ID vs OOD on Meta-World (our choice; the paper's OOD means unseen *objects*, which Meta-World lacks):
+per task, the ICs are ordered by the object's x position at reset (observation[4], the first object's
+position; it varies in all five default tasks: drawer, door, button, puck) and the top ``ood_frac`` of
+them are **OOD**: their object lies further to that side than in ANY training IC, so OOD accuracy
+measures extrapolation in placement, not just another i.i.d. draw. The remaining ICs are shuffled
+(seeded) into test (ID held-out), val (early stopping only, never reported) and train.
+
+Unseen tasks: tasks left out of ``PairConfig.tasks`` entirely; all their ICs are evaluation data.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from services.critic.pairs import (
+    FINE_INTERVALS,
+    SS_INTERVALS,
+    Pairs,
+    balance,
+    branch_candidates_from_store,
+    branch_pairs,
+    coarse_pairs,
+    counts_table,
+    randomize_order,
+    select_episodes,
+    success_failure_pairs,
+    success_success_pairs,
+)
+
+SPLITS = ("train", "val", "test", "ood")
+OBJECT_X = 4  # Meta-World observation layout: [0:3] hand, [3] gripper, [4:7] first object position
+
+
+def object_x(state0: np.ndarray) -> float:
+    """Default placement key: the first object's x position at reset."""
+    return float(state0[OBJECT_X])
+
+
+@dataclass(frozen=True)
+class ICSplit:
+    """Which split each ``(task, ic)`` is in."""
+
+    assignment: dict[tuple[str, int], str]
+
+    def of(self, task: str, ic: int) -> str | None:
+        return self.assignment.get((task, int(ic)))
+
+    def ics(self, split: str) -> set[tuple[str, int]]:
+        return {k for k, v in self.assignment.items() if v == split}
+
+    def episodes(self, store: Sequence[Any], split: str, episodes: Iterable[int] | None = None) -> list[int]:
+        return [i for i in select_episodes(store, episodes) if self.of(store[i].task, store[i].ic) == split]
+
+    def to_json(self) -> str:
+        return json.dumps(sorted([t, ic, s] for (t, ic), s in self.assignment.items()))
+
+    @classmethod
+    def from_json(cls, text: str) -> ICSplit:
+        return cls({(str(t), int(ic)): str(s) for t, ic, s in json.loads(text)})
+
+
+def split_ics(store: Sequence[Any], episodes: Iterable[int] | None = None, *, val_frac: float = 0.1,
+              test_frac: float = 0.2, ood_frac: float = 0.2,
+              placement: Callable[[np.ndarray], float] = object_x, seed: int = 0) -> ICSplit:
+    """Per task: the ``ood_frac`` ICs with the largest ``placement(states[0])`` -> "ood"; of the rest
+    (shuffled), ``test_frac`` / ``val_frac`` of the task's ICs -> "test" / "val", the others -> "train"
+    (at least one). Fractions are rounded per task. Reads one ``states`` array per IC."""
+    eps = select_episodes(store, episodes)
+    first: dict[tuple[str, int], int] = {}
+    for i in eps:
+        first.setdefault((store[i].task, store[i].ic), i)
+    by_task: dict[str, list[int]] = {}
+    for task, ic in first:
+        by_task.setdefault(task, []).append(ic)
+    rng = np.random.default_rng(seed)
+    out: dict[tuple[str, int], str] = {}
+    for task in sorted(by_task):
+        ics = sorted(by_task[task])
+        if ood_frac > 0:
+            key = {ic: placement(np.asarray(store.read_array(first[(task, ic)], "states")[0])) for ic in ics}
+            ics = sorted(ics, key=lambda ic: (key[ic], ic))
+        n = len(ics)
+        n_ood = min(round(ood_frac * n), n - 1)
+        rest = np.asarray(ics[: n - n_ood], dtype=np.int64)
+        for ic in ics[n - n_ood :]:
+            out[(task, ic)] = "ood"
+        rest = rest[rng.permutation(len(rest))]
+        n_test = min(round(test_frac * n), len(rest) - 1)
+        n_val = min(round(val_frac * n), len(rest) - 1 - n_test)
+        for j, ic in enumerate(rest.tolist()):
+            out[(task, ic)] = "test" if j < n_test else "val" if j < n_test + n_val else "train"
+    return ICSplit(out)
+
+
+@dataclass(frozen=True)
+class PairConfig:
+    """How pairs are built (saved in a critic's config.json so a result names its data)."""
+
+    tasks: tuple[str, ...] | None = None  # training tasks; None = every task in the store
+    kinds: tuple[str, ...] | None = None  # episode kinds to use (e.g. ("rollout",)); None = all
+    intervals: tuple[int, ...] = SS_INTERVALS
+    sf_pairing: str = "all"
+    sf_start: int = 0  # 0 = paper; 1 drops the t = 0 pairs whose frames show the same reset state
+    ss_sf_ratio: float | None = 1.0  # the paper's balancing; None = off
+    balance_eval: bool = True  # balance test/ood/unseen too, so "overall" mixes kinds as training does
+    use_branch: bool = False
+    branch_kind: str = "branch"
+    min_progress_gap: float = 0.0
+    coarse_fraction: float = 0.5
+    val_frac: float = 0.1
+    test_frac: float = 0.2
+    ood_frac: float = 0.2
+    seed: int = 0
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return json.loads(json.dumps(asdict(self)))
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> PairConfig:
+        d = dict(d)
+        for k in ("tasks", "kinds", "intervals"):
+            if d.get(k) is not None:
+                d[k] = tuple(d[k])
+        return cls(**d)
+
+
+@dataclass
+class CriticData:
+    """Presented (randomly ordered) pair sets plus the split and the raw counts table."""
+
+    split: ICSplit
+    sets: dict[str, Pairs]  # train, val, test, ood, unseen, fine, coarse (+ *_ood / *_unseen variants)
+    counts: dict[str, dict[str, int]]  # training data, before balancing
+    train_tasks: tuple[str, ...]
+
+
+def _rule_pairs(store, eps, cfg: PairConfig, seed: int) -> Pairs:
+    # Branch episodes are candidates from a snapshot, not whole trajectories: only the branch rule uses them.
+    traj = [i for i in eps if not (cfg.use_branch and store[i].kind == cfg.branch_kind)]
+    parts = [success_success_pairs(store, traj, cfg.intervals),
+             success_failure_pairs(store, traj, pairing=cfg.sf_pairing, start=cfg.sf_start, seed=seed)]
+    if cfg.use_branch:
+        cands = branch_candidates_from_store(store, eps, kind=cfg.branch_kind)
+        parts.append(branch_pairs(cands, min_progress_gap=cfg.min_progress_gap))
+    return Pairs.concat(parts)
+
+
+def build_critic_data(store: Sequence[Any], cfg: PairConfig | None = None, split: ICSplit | None = None) -> CriticData:
+    """Split ICs, build the three rules per split, balance, present in random order. Every set is
+    seeded from ``cfg.seed`` (and its name), so the same store + config gives the same pairs."""
+    cfg = cfg or PairConfig()
+    all_eps = select_episodes(store, kinds=cfg.kinds)
+    if cfg.use_branch and cfg.kinds is not None and cfg.branch_kind not in cfg.kinds:
+        all_eps = sorted(set(all_eps) | set(select_episodes(store, kinds=[cfg.branch_kind])))
+    store_tasks = sorted({store[i].task for i in all_eps})
+    train_tasks = tuple(cfg.tasks) if cfg.tasks is not None else tuple(store_tasks)
+    seen = [i for i in all_eps if store[i].task in train_tasks]
+    unseen = [i for i in all_eps if store[i].task not in train_tasks]
+    traj = {i for i in all_eps if not (cfg.use_branch and store[i].kind == cfg.branch_kind)}
+    if split is None:  # from whole trajectories: a branch episode's states[0] is its snapshot, not the reset
+        split = split_ics(store, [i for i in seen if i in traj], val_frac=cfg.val_frac,
+                          test_frac=cfg.test_frac, ood_frac=cfg.ood_frac, seed=cfg.seed)
+    sets: dict[str, Pairs] = {}
+    counts: dict[str, dict[str, int]] = {}
+    groups = {name: split.episodes(store, name, seen) for name in ("train", "val", "test", "ood")}
+    groups["unseen"] = unseen
+    for k, (name, eps) in enumerate(groups.items()):
+        raw = _rule_pairs(store, eps, cfg, seed=cfg.seed + 101 * k)
+        if name == "train":
+            counts = counts_table(store, raw, [i for i in eps if i in traj])
+        if name == "train" or cfg.balance_eval:
+            raw = balance(store, raw, cfg.ss_sf_ratio, seed=cfg.seed + 101 * k + 1)
+        sets[name] = randomize_order(raw, seed=cfg.seed + 101 * k + 2)
+        if name in ("test", "ood", "unseen"):
+            suffix = "" if name == "test" else f"_{name}"
+            ss_eps = [i for i in eps if i in traj]
+            sets["fine" + suffix] = randomize_order(success_success_pairs(store, ss_eps, FINE_INTERVALS),
+                                                    seed=cfg.seed + 101 * k + 3)
+            sets["coarse" + suffix] = randomize_order(coarse_pairs(store, ss_eps, cfg.coarse_fraction),
+                                                      seed=cfg.seed + 101 * k + 4)
+    return CriticData(split=split, sets=sets, counts=counts, train_tasks=train_tasks)

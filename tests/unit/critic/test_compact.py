@@ -1,0 +1,130 @@
+"""Compact critic: protocol, exact antisymmetry, checkpoint round trip, training on the bar task."""
+
+import json
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from services.critic.compact import CONFIG_FILE, WEIGHTS_FILE, CompactConfig, CompactCritic, to_input
+from services.critic.compact_train import LOG_FILE, AugmentConfig, TrainConfig, augment_pair, train_compact
+from services.critic.interface import Critic, IndexedCritic
+from services.critic.pairset import FrameCache, PairSet
+from services.critic.splits import PairConfig, build_critic_data
+
+torch.set_num_threads(1)
+SMALL = dict(resolution=32, widths=(16, 32, 32), strides=(2, 2, 2), head_width=32, task_dim=8)
+
+
+def _frames(n, size=32, seed=0):
+    return np.random.default_rng(seed).integers(0, 256, (n, size, size, 3), dtype=np.uint8)
+
+
+def test_protocol_shape_and_exact_antisymmetry():
+    critic = CompactCritic.create(["bar-a", "bar-b"], seed=0, **SMALL)
+    assert isinstance(critic, Critic)
+    a, b = _frames(7, seed=1), _frames(7, seed=2)
+    for task in ("bar-a", "never-seen"):  # an unknown task falls back to <unk>, it does not raise
+        p, q = critic.compare(task, a, b), critic.compare(task, b, a)
+        assert p.dtype == np.float64 and p.shape == (7,) and np.all((p >= 0) & (p <= 1))
+        np.testing.assert_allclose(p + q, 1.0, rtol=0, atol=1e-12)
+    assert np.all(critic.compare("bar-a", a, a) == 0.5)  # identical frames: no preference at all
+    # Batch composition does not matter (GroupNorm, no batch statistics) beyond float rounding.
+    np.testing.assert_allclose(critic.compare("bar-a", a[:3], b[:3]), critic.compare("bar-a", a, b)[:3], atol=1e-6)
+    assert critic.compare("bar-a", a[:0], b[:0]).shape == (0,)
+
+
+def test_compare_set_matches_compare_and_is_antisymmetric():
+    critic = CompactCritic.create(["t"], seed=1, **SMALL)
+    assert isinstance(critic, IndexedCritic)
+    frames = _frames(5, seed=9)
+    frames[4] = frames[1]  # a duplicate frame at another index: still no preference
+    a, b = np.array([0, 0, 1, 2, 3, 1, 2]), np.array([1, 2, 3, 4, 0, 4, 2])
+    p = critic.compare_set("t", frames, a, b)
+    assert p.dtype == np.float64 and p.shape == (7,)
+    np.testing.assert_allclose(p, critic.compare("t", frames[a], frames[b]), atol=1e-6)
+    np.testing.assert_allclose(p + critic.compare_set("t", frames, b, a), 1.0, rtol=0, atol=1e-12)
+    assert p[5] == 0.5 and p[6] == 0.5
+    assert critic.compare_set("t", frames, a[:0], b[:0]).shape == (0,)
+    with pytest.raises(ValueError):
+        critic.compare_set("t", frames, np.array([0]), np.array([5]))
+
+
+def test_input_validation_and_resize():
+    critic = CompactCritic.create(["t"], **SMALL)
+    with pytest.raises(ValueError):
+        critic.compare("t", _frames(2).astype(np.float32), _frames(2))
+    with pytest.raises(ValueError):
+        critic.compare("t", _frames(2), _frames(3))
+    assert critic.compare("t", _frames(2, size=48), _frames(2, size=48, seed=5)).shape == (2,)
+    assert to_input(_frames(2, size=48), 32).shape == (2, 3, 32, 32)
+
+
+def test_save_load_exact(tmp_path):
+    critic = CompactCritic.create(["bar-a", "bar-b"], seed=3, **SMALL)
+    critic.save(tmp_path / "ck", extra={"note": "x"})
+    assert sorted(p.name for p in (tmp_path / "ck").iterdir()) == [CONFIG_FILE, WEIGHTS_FILE]
+    back = CompactCritic.load(tmp_path / "ck")
+    assert back.config == critic.config and back.extra == {"note": "x"} and back.tasks == ("bar-a", "bar-b")
+    for k, v in critic.net.state_dict().items():
+        assert torch.equal(v, back.net.state_dict()[k]), k
+    a, b = _frames(5, seed=4), _frames(5, seed=6)
+    assert np.array_equal(critic.compare("bar-b", a, b), back.compare("bar-b", a, b))
+    meta = json.loads((tmp_path / "ck" / CONFIG_FILE).read_text())
+    meta["format"] = "something-else"
+    (tmp_path / "ck" / CONFIG_FILE).write_text(json.dumps(meta))
+    with pytest.raises(ValueError):
+        CompactCritic.load(tmp_path / "ck")
+    assert CompactConfig.from_dict(critic.config.to_dict()) == critic.config
+
+
+def test_augmentation_is_pair_consistent():
+    x = to_input(_frames(6), 32)
+    gen = torch.Generator().manual_seed(0)
+    xa, xb = augment_pair(x, x.clone(), AugmentConfig(shift_frac=0.1), gen)
+    assert torch.equal(xa, xb)  # same shift and colour change for both frames of a pair
+    assert not torch.equal(xa, x)
+
+
+def _data(bars):
+    # sf_start=1: the t = 0 pairs show the same reset state (a tie for any critic), see pairs.py.
+    return build_critic_data(bars, PairConfig(sf_start=1, seed=0))
+
+
+def test_training_is_deterministic_and_respects_budget(bars, tmp_path):
+    data = _data(bars)
+    cache = FrameCache(bars)
+    train, val = PairSet(bars, data.sets["train"], cache=cache), PairSet(bars, data.sets["val"], cache=cache)
+    model = CompactConfig(tasks=data.train_tasks, **SMALL)
+    cfg = TrainConfig(max_steps=4, batch_size=16, warmup_steps=2, eval_every=2, log_every=2, seed=5)
+    c1 = train_compact(train, val, model, cfg, tmp_path / "r1", progress=False)
+    c2 = train_compact(train, val, model, cfg, tmp_path / "r2", progress=False)
+    for k, v in c1.net.state_dict().items():
+        assert torch.equal(v, c2.net.state_dict()[k]), k
+    timed = train_compact(train, val, model, TrainConfig(max_steps=10_000, max_minutes=0.02, batch_size=16),
+                          tmp_path / "r3", progress=False)
+    assert timed.extra["stopped_by"] == "time budget" and timed.extra["steps"] < 10_000
+    assert torch.get_num_threads() == 1
+
+
+def test_short_training_learns_the_bar_task(bars, tmp_path):
+    data = _data(bars)
+    cache = FrameCache(bars)
+    train, val = PairSet(bars, data.sets["train"], cache=cache), PairSet(bars, data.sets["val"], cache=cache)
+    model = CompactConfig(tasks=data.train_tasks, **SMALL)
+    cfg = TrainConfig(max_steps=400, batch_size=32, lr=3e-3, warmup_steps=20, eval_every=50, patience=3,
+                      max_minutes=0.5, seed=0)
+    t0 = time.perf_counter()
+    critic = train_compact(train, val, model, cfg, tmp_path / "ck", progress=False)
+    assert time.perf_counter() - t0 < 40
+    test = PairSet(bars, data.sets["test"], cache=cache)
+    probs = np.concatenate([critic.compare(task, a, b) for task, _, a, b, _ in test.iter_batches(64)])
+    labels = np.concatenate([y for *_, y in test.iter_batches(64)])
+    acc = float(np.mean((probs > 0.5) == (labels == 1)))
+    assert acc >= 0.95, (acc, critic.extra)
+    log = [json.loads(x) for x in (tmp_path / "ck" / LOG_FILE).read_text().splitlines()]
+    assert any("val_acc" in r for r in log) and all("step" in r for r in log)
+    assert {"loss", "train_acc", "lr"} <= set(log[0])
+    back = CompactCritic.load(tmp_path / "ck")  # the saved checkpoint is the best one, reloadable
+    assert back.extra["best_val_acc"] == critic.extra["best_val_acc"]
