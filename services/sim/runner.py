@@ -1,0 +1,221 @@
+"""Runs many Meta-World episodes (task x initial condition x seed) with one selector, in parallel worker
+processes, optionally recording them in the dataset format. Used by ``robocritic collect``, ``policy
+eval`` and the steering evaluation.
+
+Everything a worker needs travels as a plain ``RunSpec`` (strings and numbers): each worker loads its own
+policy / critic / simulator once and keeps one env per task, re-pinned to each initial condition.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import sys
+from collections.abc import Iterable, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from services.sim.tasks import FRAME_STRIDE
+
+
+@dataclass(frozen=True)
+class Job:
+    task: str
+    ic: int
+    seed: int
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    policy_path: str
+    selector: str = "base"  # "base" | "oracle" | "critic"
+    critic_backend: str = "compact"
+    critic_path: str = ""
+    options: dict[str, Any] = field(default_factory=dict)  # StepOptions fields
+    max_steps: dict[str, int] = field(default_factory=dict)  # per task
+    default_max_steps: int = 150
+    camera: str = "corner"
+    size: int = 128
+    frame_stride: int = FRAME_STRIDE
+    record_dir: str = ""  # "" = do not record
+    kind: str = "rollout"
+    torch_threads: int = 1
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    task: str
+    ic: int
+    seed: int
+    selector: str
+    success: bool
+    length: int
+    first_success: int | None
+    replans: int
+    fallbacks: int
+    # Per re-plan selection diagnostics (oracle/critic selectors): how many of the K candidates would
+    # succeed, and whether the chosen one does.
+    cand_successes: list[int] = field(default_factory=list)
+    chosen_success: list[bool] = field(default_factory=list)
+    chosen_rank: list[int] = field(default_factory=list)  # rank of the chosen by oracle order (0 = best)
+
+
+_W: dict[str, Any] = {}  # per worker process: built once by _init
+
+
+def _init(spec: RunSpec) -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", str(spec.torch_threads))
+    import torch
+
+    from services.orchestrator.steerer import StepOptions
+    from services.policy.factory import make_policy
+
+    torch.set_num_threads(spec.torch_threads)
+    _W.clear()
+    _W["spec"] = spec
+    _W["policy"] = make_policy("diffusion", spec.policy_path)
+    _W["options"] = StepOptions(**spec.options)
+    _W["envs"] = {}
+    if spec.selector in ("oracle", "critic"):
+        from services.worldmodel.sim import SimWorldModel
+
+        _W["wm"] = SimWorldModel(camera=spec.camera, size=spec.size, workers=0)
+    if spec.selector == "critic":
+        from services.critic.factory import make_critic
+
+        _W["critic"] = make_critic(spec.critic_backend, spec.critic_path)
+    if spec.record_dir:
+        from services.sim.dataset import EpisodeWriter
+
+        _W["writer"] = EpisodeWriter(spec.record_dir)
+
+
+def _env(task: str, ic: int):
+    from services.sim.env import SimEnv
+
+    envs = _W["envs"]
+    spec: RunSpec = _W["spec"]
+    if task not in envs:
+        envs[task] = SimEnv(task, ic, camera=spec.camera, size=spec.size)
+    else:
+        envs[task].set_initial_condition(ic)
+    return envs[task]
+
+
+def _selector(job: Job):
+    from services.sim.selectors import BaseSelector, OracleSelector, SteeredSelector
+
+    spec: RunSpec = _W["spec"]
+    if spec.selector == "base":
+        return BaseSelector(_W["policy"], seed=job.seed, ic=job.ic)
+    if spec.selector == "oracle":
+        return OracleSelector(_W["policy"], _W["wm"], _W["options"], seed=job.seed, ic=job.ic)
+    if spec.selector == "critic":
+        return SteeredSelector(_W["policy"], _W["wm"], _W["critic"], _W["options"], seed=job.seed, ic=job.ic)
+    raise ValueError(f"unknown selector {spec.selector!r}")
+
+
+def _run(job: Job) -> EpisodeResult:
+    from services.sim.rollout import run_episode
+
+    spec: RunSpec = _W["spec"]
+    choose = _selector(job)
+    try:
+        ep = run_episode(
+            _env(job.task, job.ic), choose, execute_steps=_W["options"].execute_steps,
+            max_steps=spec.max_steps.get(job.task, spec.default_max_steps), frame_stride=spec.frame_stride,
+            seed=job.seed, kind=spec.kind, meta={"selector": spec.selector},
+        )
+    finally:
+        if hasattr(choose, "close"):
+            choose.close()
+    if "writer" in _W:
+        _W["writer"].append(ep)
+    return _summarise(job, spec.selector, ep)
+
+
+def _summarise(job: Job, selector: str, ep: Any) -> EpisodeResult:
+    x = ep.extras
+    cand_succ: list[int] = []
+    chosen_succ: list[bool] = []
+    ranks: list[int] = []
+    if "cand_success" in x and "chosen" in x:
+        for cs, cp, ch in zip(x["cand_success"], x["cand_progress"], x["chosen"], strict=True):
+            order = np.lexsort((-cp, ~cs))  # successes first, then progress
+            cand_succ.append(int(cs.sum()))
+            c = int(ch) if int(ch) >= 0 else 0
+            chosen_succ.append(bool(cs[c]))
+            ranks.append(int(np.nonzero(order == c)[0][0]))
+    return EpisodeResult(
+        task=job.task, ic=job.ic, seed=job.seed, selector=selector, success=bool(ep.success),
+        length=int(ep.length), first_success=ep.first_success_step, replans=int(len(x["replan_steps"])),
+        fallbacks=int(np.sum(x["fallback"])) if "fallback" in x else 0,
+        cand_successes=cand_succ, chosen_success=chosen_succ, chosen_rank=ranks,
+    )
+
+
+def run_jobs(spec: RunSpec, jobs: Sequence[Job], workers: int = 2, progress: bool = True,
+             desc: str | None = None) -> list[EpisodeResult]:
+    """Run every job; ``workers=0`` runs in this process. Results come back in job order."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(jobs), desc=desc or spec.selector, disable=not progress, file=sys.stderr,
+               dynamic_ncols=True)
+    results: dict[int, EpisodeResult] = {}
+    ok = 0
+    try:
+        if workers <= 0:
+            _init(spec)
+            for i, job in enumerate(jobs):
+                results[i] = _run(job)
+                ok += results[i].success
+                bar.update(1)
+                bar.set_postfix(success=f"{ok / (i + 1):.2f}")
+        else:
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(workers, initializer=_init, initargs=(spec,)) as pool:
+                for n, (i, res) in enumerate(pool.imap_unordered(_indexed_run, list(enumerate(jobs))), 1):
+                    results[i] = res
+                    ok += res.success
+                    bar.update(1)
+                    bar.set_postfix(success=f"{ok / n:.2f}")
+    finally:
+        bar.close()
+        if workers <= 0:
+            _close_worker()
+    return [results[i] for i in range(len(jobs))]
+
+
+def _indexed_run(item: tuple[int, Job]) -> tuple[int, EpisodeResult]:
+    return item[0], _run(item[1])
+
+
+def _close_worker() -> None:
+    for env in _W.get("envs", {}).values():
+        env.close()
+    if "wm" in _W:
+        _W["wm"].close()
+    _W.clear()
+
+
+def jobs_for(tasks: Iterable[str], ics: Iterable[int], seeds: Iterable[int]) -> list[Job]:
+    seeds, ics = list(seeds), list(ics)
+    return [Job(t, ic, s) for t in tasks for s in seeds for ic in ics]
+
+
+def success_table(results: Sequence[EpisodeResult]) -> dict[str, dict[str, float]]:
+    """Per task: success rate, its standard error over seeds (each seed's rate over the ICs is one
+    sample, as the paper reports ± over 5 runs), and the episode count."""
+    out: dict[str, dict[str, float]] = {}
+    for task in sorted({r.task for r in results}):
+        rs = [r for r in results if r.task == task]
+        per_seed = [np.mean([r.success for r in rs if r.seed == s]) for s in sorted({r.seed for r in rs})]
+        se = float(np.std(per_seed, ddof=1) / np.sqrt(len(per_seed))) if len(per_seed) > 1 else float("nan")
+        out[task] = {"success": float(np.mean([r.success for r in rs])), "se": se, "episodes": len(rs)}
+    return out
+
+
+def to_dicts(results: Sequence[EpisodeResult]) -> list[dict[str, Any]]:
+    return [asdict(r) for r in results]

@@ -1,0 +1,117 @@
+"""How an episode picks its chunk at each re-plan: the base policy, the best-of-K oracle, or the steering
+core with a critic. Each selector is a ``choose(obs) -> (chunk, record)`` callable for ``run_episode``.
+
+Seeding: the policy's sampling seed at a re-plan is a function of (episode seed, ic, re-plan index), so a
+selector run twice gives the same episode, and every selector faces the same noise stream per episode.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import zlib
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from services.common.types import Observation
+from services.orchestrator.selection import dimension_weights, farthest_point_sample
+from services.orchestrator.steerer import Steerer, StepOptions
+
+
+def replan_seed(seed: int, ic: int, task: str, seq: int) -> int:
+    return zlib.crc32(f"{task}|{ic}|{seed}|{seq}".encode()) & 0x7FFFFFFF
+
+
+@dataclass
+class BaseSelector:
+    """The base policy alone: one sample per re-plan (what the robot does without steering)."""
+
+    policy: Any
+    seed: int = 0
+    ic: int = 0
+
+    def __call__(self, obs: Observation) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        chunk = self.policy.sample(obs, 1, seed=replan_seed(self.seed, self.ic, obs.task, obs.seq))[0]
+        return chunk, {}
+
+
+@dataclass
+class OracleSelector:
+    """Best-of-K by the true task signal: N samples -> FPS to K -> simulate each -> the candidate that
+    succeeds (else makes most progress). The ceiling a perfect critic could reach with this policy."""
+
+    policy: Any
+    worldmodel: Any  # SimWorldModel (needs predict_outcomes)
+    options: StepOptions
+    seed: int = 0
+    ic: int = 0
+
+    def __call__(self, obs: Observation) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        opt = self.options
+        samples = self.policy.sample(obs, opt.num_samples, seed=replan_seed(self.seed, self.ic, obs.task, obs.seq))
+        idx = farthest_point_sample(samples, opt.num_candidates,
+                                    dimension_weights(samples.shape[2], opt.gripper_dims, opt.gripper_weight))
+        out = self.worldmodel.predict_outcomes(obs, samples[idx])
+        best = int(out.oracle_order()[0])
+        record = {
+            "chosen": np.int32(best),
+            "cand_success": np.asarray(out.success, dtype=np.bool_),
+            "cand_progress": np.asarray(out.progress, dtype=np.float32),
+        }
+        return samples[idx][best], record
+
+
+class SteeredSelector:
+    """The steering core (policy -> FPS -> world model -> critic tournament), run in process. When the
+    world model also reports true outcomes, each re-plan records them for selection diagnostics."""
+
+    def __init__(self, policy: Any, worldmodel: Any, critic: Any, options: StepOptions, seed: int = 0,
+                 ic: int = 0, with_outcomes: bool = True) -> None:
+        self._seeded = _SeededPolicy(policy)
+        self._wm = _OutcomeRecorder(worldmodel) if with_outcomes else worldmodel
+        self.steerer = Steerer(self._seeded, self._wm, critic, options)
+        self.seed, self.ic = seed, ic
+        self._loop = asyncio.new_event_loop()
+
+    def __call__(self, obs: Observation) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+        self._seeded.next_seed = replan_seed(self.seed, self.ic, obs.task, obs.seq)
+        res = self._loop.run_until_complete(self.steerer.step(obs))
+        k = self.steerer.options.num_candidates
+        record: dict[str, np.ndarray] = {
+            "chosen": np.int32(res.chosen_index),
+            "fallback": np.bool_(res.fallback),
+            "votes": (res.result.votes if res.result is not None else np.zeros(k)).astype(np.float32),
+        }
+        if isinstance(self._wm, _OutcomeRecorder):
+            last = self._wm.last
+            record["cand_success"] = np.asarray(last.success if last else np.zeros(k), dtype=np.bool_)
+            record["cand_progress"] = np.asarray(last.progress if last else np.zeros(k), dtype=np.float32)
+        return res.actions, record
+
+    def close(self) -> None:
+        self.steerer.close()
+        self._loop.close()
+
+
+class _SeededPolicy:
+    """Passes the selector's per-re-plan seed to a policy whose ``sample`` takes ``seed=``."""
+
+    def __init__(self, policy: Any) -> None:
+        self.policy, self.next_seed = policy, None
+
+    def sample(self, obs: Observation, n: int) -> np.ndarray:
+        return self.policy.sample(obs, n, seed=self.next_seed)
+
+
+class _OutcomeRecorder:
+    """A WorldModel wrapper that keeps the simulator's true outcomes of the last prediction."""
+
+    def __init__(self, worldmodel: Any) -> None:
+        self.worldmodel, self.last = worldmodel, None
+
+    def predict(self, obs: Observation, candidates: np.ndarray) -> np.ndarray:
+        self.last = None
+        out = self.worldmodel.predict_outcomes(obs, candidates)
+        self.last = out
+        return out.frames
