@@ -102,17 +102,15 @@ def print_table(result: dict[str, Any]) -> None:
     print(f"{'mean':28s} {m['base_success']:7.3f} {'':6s} {m['oracle_success']:7.3f}")
 
 
-def evaluate_and_report(settings: Any, quick: bool, out: str, args: argparse.Namespace | None = None,
-                        name: str = "policy_baseline") -> int:
-    tasks = list(args.tasks) if args else list(DEFAULT_TASKS)
-    ics = range(*args.ics) if args else EVAL_ICS
-    seeds = args.seeds if args else 5
-    if quick:
+def evaluate_and_report(settings: Any, args: argparse.Namespace, out: str, name: str = "policy_baseline") -> int:
+    ics = range(*args.ics)
+    seeds = args.seeds
+    if args.quick:
         ics, seeds = range(ics.start, ics.start + 2), 2
-    n_oracle = args.oracle_ics if args and args.oracle_ics else len(ics)
+    n_oracle = args.oracle_ics if args.oracle_ics else len(ics)
     oracle_ics = range(ics.start, ics.start + min(n_oracle, len(ics)))
-    oracle_seeds = args.oracle_seeds if args and args.oracle_seeds else seeds
-    result = evaluate(settings, tasks, ics, seeds, oracle_ics, oracle_seeds, args.workers if args else 2)
+    oracle_seeds = args.oracle_seeds if args.oracle_seeds else seeds
+    result = evaluate(settings, list(args.tasks), ics, seeds, oracle_ics, oracle_seeds, args.workers)
     result["command"] = "robocritic " + " ".join(shlex.quote(a) for a in sys.argv[1:])
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -127,4 +125,4 @@ def run(args: argparse.Namespace, settings: Any) -> int:
     if not (Path(settings.policy.path) / "config.json").is_file():
         print(f"robocritic policy eval: no policy checkpoint at {settings.policy.path} (policy.path)", file=sys.stderr)
         return 2
-    return evaluate_and_report(settings, args.quick, args.out, args)
+    return evaluate_and_report(settings, args, args.out)

@@ -25,6 +25,11 @@ def register_backend(name: str, loader: str | Callable[..., Policy], *, replace:
     _BACKENDS[name] = loader
 
 
+def get_backend(name: str) -> str | Callable[..., Policy] | None:
+    """The registered loader (string or callable) for ``name``, or None."""
+    return _BACKENDS.get(name)
+
+
 def available_backends() -> list[str]:
     return sorted(_BACKENDS)
 

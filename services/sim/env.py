@@ -192,7 +192,8 @@ class SimEnv:
         head = read_snapshot_header(arr)
         if head.task_crc != self._crc or head.ic != self.ic:
             raise ValueError(f"snapshot is from another task or ic (ic {head.ic}), this env is {self.task} ic {self.ic}")
-        a = np.asarray(arr)
+        # A copy: snapshots arrive read-only from Ray's object store, and mj_setState refuses those.
+        a = np.array(arr, dtype=np.float64, copy=True)
         n_mj, n_prev, n_last = int(a[5]), int(a[9]), int(a[10])
         if n_mj != self._n_mj:
             raise ValueError(f"snapshot MuJoCo state size {n_mj} != model's {self._n_mj}")

@@ -1,0 +1,121 @@
+"""The Ray Serve application: policy, world model and critic deployments behind a FastAPI ingress.
+
+``build_app(settings)`` composes the deployments with ``.bind()`` (configuration enters once, one section
+per deployment); ``app_builder(args)`` is the same for ``serve run services.app:app_builder`` and KubeRay
+(``import_path: services.app:app_builder``), with ``args`` = ``{"config": "path.yaml", "section.key":
+value, ...}`` or nested ``{"section": {"key": value}}``. The ingress serves the REST critic
+(``services/critic/http.py``) and holds the three handles, so ``serve.run`` deploys all of them; the
+orchestrator gets its own handles with ``services.orchestrator.handles.app_handles()`` and runs the
+steering core itself (see docs/serving.md).
+
+A backend registered in the building process (``services.<service>.factory.register_backend``) is
+forwarded to the replicas that build the model, so a test or plug-in can add one without a package.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Mapping
+from typing import Any
+
+from ray import serve
+from ray.serve import Application
+from ray.serve.handle import DeploymentHandle
+
+from services.common.settings import Settings, load_settings, parse_overrides
+from services.critic import deployment as critic_dep
+from services.critic import factory as critic_factory
+from services.critic.http import create_rest_app
+from services.orchestrator.handles import APP_NAME, INGRESS, CriticHandle
+from services.policy import deployment as policy_dep
+from services.policy import factory as policy_factory
+from services.worldmodel import deployment as wm_dep
+from services.worldmodel import factory as wm_factory
+
+INGRESS_OPTIONS: dict[str, Any] = {
+    "num_replicas": 1,
+    "max_ongoing_requests": 64,
+    "ray_actor_options": {"num_cpus": 0.25},  # HTTP parsing only; Serve's default of 1 CPU fills small nodes
+}
+READY_TIMEOUT_S = 2.0
+
+
+@serve.deployment(name=INGRESS)
+@serve.ingress()
+class Ingress:
+    """REST front door. Holds the three deployments' handles (so they belong to the app) and serves the
+    critic REST API over the critic deployment's batch queue."""
+
+    def __init__(self, policy: DeploymentHandle, worldmodel: DeploymentHandle, critic: DeploymentHandle,
+                 settings: Settings) -> None:
+        self._handles = (policy, worldmodel, critic)
+        self._critic = CriticHandle(critic)
+        self._settings = settings
+
+    def __serve_build_asgi_app__(self):
+        return create_rest_app(self._critic, self._settings, ready=self._ready)
+
+    async def _ready(self) -> bool:
+        await asyncio.wait_for(asyncio.gather(*(_awaited(h.stats.remote()) for h in self._handles)), READY_TIMEOUT_S)
+        return True
+
+
+async def _awaited(response: Any) -> Any:
+    return await response
+
+
+def _policy_loader(name: str) -> Any:
+    return policy_factory.get_backend(name)
+
+
+def build_app(settings: Settings) -> Application:
+    """The application graph: ``Ingress(policy, worldmodel, critic, settings)``."""
+    p, w, c = settings.policy, settings.worldmodel, settings.critic
+    policy = policy_dep.PolicyDeployment.options(**policy_dep.deployment_options(p)).bind(
+        p, _policy_loader(p.backend)
+    )
+    worldmodel = wm_dep.WorldModelDeployment.options(**wm_dep.deployment_options(w)).bind(
+        w, wm_factory.get_backend(w.backend)
+    )
+    critic = critic_dep.CriticDeployment.options(**critic_dep.deployment_options(c)).bind(
+        c, critic_factory.get_backend(c.backend)
+    )
+    return Ingress.options(**INGRESS_OPTIONS).bind(policy, worldmodel, critic, settings)
+
+
+def _merge(base: dict[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in top.items():
+        out[k] = _merge(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def settings_from_args(args: Mapping[str, Any] | None) -> Settings:
+    """``{"config": path, "policy.backend": "diffusion", "critic": {"backend": "vlm"}}`` -> Settings.
+    String values are parsed like ``--set`` (flow YAML for lists); the environment applies as usual."""
+    args = dict(args or {})
+    path = args.pop("config", None) or args.pop("config_path", None)
+    tree: dict[str, Any] = {}
+    for key, value in args.items():
+        if isinstance(value, str):
+            tree = _merge(tree, parse_overrides([f"{key}={value}"]))
+            continue
+        node: dict[str, Any] = {}
+        cur = node
+        *parents, leaf = str(key).split(".")
+        for part in parents:
+            cur = cur.setdefault(part, {})
+        cur[leaf] = dict(value) if isinstance(value, Mapping) else value
+        tree = _merge(tree, node)
+    return load_settings(path, tree)
+
+
+def app_builder(args: dict[str, Any]) -> Application:
+    """Entry point for ``serve run services.app:app_builder [config=...] [section.key=value ...]``."""
+    return build_app(settings_from_args(args))
+
+
+def serve_app(settings: Settings, *, name: str = APP_NAME, blocking: bool = False) -> DeploymentHandle:
+    """Start Serve's HTTP proxy on ``settings.http`` host/port and run the app at route prefix "/"."""
+    serve.start(http_options={"host": settings.http.host, "port": settings.http.port})
+    return serve.run(build_app(settings), name=name, route_prefix="/", blocking=blocking)

@@ -1,0 +1,228 @@
+"""``CriticDeployment``: the critic as a Ray Serve deployment, batching pairwise queries across sessions.
+
+Two verbs, one batch queue:
+
+* ``compare_set(task, frames [K,h,w,3], a_idx [P], b_idx [P]) -> [P]``: P(frames[b] better than
+  frames[a]) for each pair. The steering loop sends a step's K frames once (as an object-store
+  reference that Ray resolves here) with its C(K,2) pairs (twice that with debiasing).
+* ``compare(task, frames_a [B,...], frames_b [B,...]) -> [B]``: the plain ``Critic`` verb.
+
+Concurrent requests (one per robot session) are coalesced by ``@serve.batch``; requests with the same
+task and frame size are concatenated into ONE backend call, their pair indices offset, so an indexed
+backend (the VLM's ``compare_set``) still encodes each frame once: K vision encodings per step, not
+2 * C(K,2). ``stats()`` and the ``robocritic_critic_vision_encodings_per_request`` histogram report it.
+Model work runs on one dedicated thread created in ``__init__``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections import Counter, deque
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+import numpy as np
+from ray import serve
+from ray.serve import metrics
+
+from services.common.codec import CodecError, check_task
+from services.common.settings import CriticSettings
+from services.critic.factory import make_critic, register_backend
+
+MAX_FRAMES = 64  # per request (the steering settings' bound on K)
+MAX_PAIRS = MAX_FRAMES * (MAX_FRAMES - 1)  # all ordered pairs: C(K, 2) asked both ways
+
+
+def deployment_options(settings: CriticSettings) -> dict[str, Any]:
+    return {
+        "num_replicas": settings.num_replicas,
+        "max_ongoing_requests": 2 * settings.max_batch_size,
+        "ray_actor_options": {"num_cpus": settings.num_cpus, "num_gpus": settings.num_gpus},
+    }
+
+
+def _backend_kwargs(settings: CriticSettings) -> dict[str, Any]:
+    if settings.backend == "vlm":
+        return {"device": "cuda" if settings.num_gpus > 0 else "cpu"}
+    return {}
+
+
+def _check_stack(frames: Any, name: str, max_n: int) -> np.ndarray:
+    f = np.asarray(frames)
+    if f.ndim != 4 or f.shape[3] != 3 or f.dtype != np.uint8 or not 1 <= f.shape[0] <= max_n:
+        raise ValueError(f"{name} must be a uint8 [N, h, w, 3] stack with 1 <= N <= {max_n}, "
+                         f"got {f.dtype} {list(f.shape)}")
+    return f
+
+
+def _check_indices(a_idx: Any, b_idx: Any, k: int) -> tuple[np.ndarray, np.ndarray]:
+    a, b = np.asarray(a_idx), np.asarray(b_idx)
+    if a.ndim != 1 or a.shape != b.shape or not 1 <= a.size <= MAX_PAIRS:
+        raise ValueError(f"a_idx and b_idx must be equal-length 1-D index arrays (1..{MAX_PAIRS}), "
+                         f"got {list(a.shape)} and {list(b.shape)}")
+    if a.dtype.kind not in "iu" or b.dtype.kind not in "iu":
+        raise ValueError("a_idx and b_idx must be integer arrays")
+    if min(a.min(), b.min()) < 0 or max(a.max(), b.max()) >= k:
+        raise ValueError(f"pair index out of range for {k} frames")
+    return a.astype(np.int64), b.astype(np.int64)
+
+
+class _Failed:
+    """A per-request failure inside a batch (``serve.batch`` takes one result value per request)."""
+
+    def __init__(self, exc: BaseException) -> None:
+        self.exc = exc
+
+
+@serve.deployment(name="critic")
+class CriticDeployment:
+    def __init__(self, settings: CriticSettings, loader: str | Callable[..., Any] | None = None) -> None:
+        if loader is not None:  # a backend registered where the app was built (e.g. a test's)
+            register_backend(settings.backend, loader, replace=True)
+        self._thread = ThreadPoolExecutor(1, thread_name_prefix="critic")
+        self._critic = self._thread.submit(
+            make_critic, settings.backend, settings.path, **_backend_kwargs(settings)
+        ).result()
+        self._indexed = callable(getattr(self._critic, "compare_set", None))
+        self._batch.set_max_batch_size(settings.max_batch_size)
+        self._batch.set_batch_wait_timeout_s(settings.batch_wait_timeout_s)
+        self._batch_sizes: Counter[int] = Counter()
+        self._recent_batches: deque[int] = deque(maxlen=256)
+        self._recent_requests: deque[dict[str, int]] = deque(maxlen=256)
+        self._requests = self._pairs = self._encodings = 0
+        self._m_batch = metrics.Histogram(
+            "robocritic_critic_batch_size", "requests per batched critic call", boundaries=[1, 2, 4, 8, 16, 32, 64]
+        )
+        self._m_pairs = metrics.Counter("robocritic_critic_pairs", "pairwise queries answered")
+        self._m_enc = metrics.Counter("robocritic_critic_vision_encodings", "images put through the vision tower")
+        self._m_enc_req = metrics.Histogram(
+            "robocritic_critic_vision_encodings_per_request",
+            "vision encodings per request (= per steering step): K with frame reuse, 2*C(K,2) without",
+            boundaries=[1, 2, 4, 5, 8, 10, 16, 20, 32, 64, 128],
+        )
+
+    # ---- the two verbs --------------------------------------------------------------------------
+    async def compare_set(self, task: str, frames: np.ndarray, a_idx: np.ndarray, b_idx: np.ndarray) -> np.ndarray:
+        """``[P]`` float64: P(frames[b_idx[p]] shows more progress than frames[a_idx[p]])."""
+        task = self._check_task(task)
+        f = _check_stack(frames, "frames", MAX_FRAMES)
+        a, b = _check_indices(a_idx, b_idx, len(f))
+        return self._unwrap(await self._batch(task, f, a, b))
+
+    async def compare(self, task: str, frames_a: np.ndarray, frames_b: np.ndarray) -> np.ndarray:
+        """``Critic.compare``: ``[B]`` float64, P(frames_b[i] better than frames_a[i])."""
+        task = self._check_task(task)
+        fa, fb = _check_stack(frames_a, "frames_a", MAX_PAIRS), _check_stack(frames_b, "frames_b", MAX_PAIRS)
+        if fa.shape != fb.shape:
+            raise ValueError(f"frames_a {list(fa.shape)} and frames_b {list(fb.shape)} differ in shape")
+        n = len(fa)
+        idx = np.arange(n, dtype=np.int64)
+        return self._unwrap(await self._batch(task, np.concatenate([fa, fb]), idx, idx + n))
+
+    @staticmethod
+    def _check_task(task: Any) -> str:
+        if not isinstance(task, str):
+            raise TypeError(f"task must be a str, got {type(task).__name__}")
+        try:
+            return check_task(task)
+        except CodecError as exc:
+            raise ValueError(str(exc)) from None
+
+    @staticmethod
+    def _unwrap(out: Any) -> np.ndarray:
+        if isinstance(out, _Failed):
+            raise out.exc
+        return out
+
+    # ---- batching -------------------------------------------------------------------------------
+    @serve.batch(max_batch_size=64, batch_wait_timeout_s=0.005)
+    async def _batch(
+        self, tasks: list[str], frames: list[np.ndarray], a_idx: list[np.ndarray], b_idx: list[np.ndarray]
+    ) -> list[Any]:
+        n = len(tasks)
+        self._batch_sizes[n] += 1
+        self._recent_batches.append(n)
+        self._m_batch.observe(n)
+        groups: dict[tuple, list[int]] = {}
+        for i in range(n):
+            groups.setdefault((tasks[i], frames[i].shape[1:]), []).append(i)
+        out: list[Any] = [None] * n
+        loop = asyncio.get_running_loop()
+        for (task, _), idx in groups.items():
+            try:
+                probs, delta = await loop.run_in_executor(
+                    self._thread, self._run_group, task, [frames[i] for i in idx],
+                    [a_idx[i] for i in idx], [b_idx[i] for i in idx],
+                )
+            except Exception as exc:  # one failing group must not fail the other sessions' requests
+                for i in idx:
+                    out[i] = _Failed(exc)
+                continue
+            start = 0
+            for i in idx:
+                p = len(a_idx[i])
+                out[i] = probs[start : start + p]
+                start += p
+                self._account(i, a_idx[i], b_idx[i], counted=delta is not None)
+            if delta is not None:
+                self._encodings += delta
+                self._m_enc.inc(delta)
+        return out
+
+    def _run_group(
+        self, task: str, frames: list[np.ndarray], a_idx: list[np.ndarray], b_idx: list[np.ndarray]
+    ) -> tuple[np.ndarray, int | None]:
+        """One backend call for a group of requests (on the model thread). Returns the concatenated
+        probabilities and the measured number of vision encodings (None if the backend counts none)."""
+        offsets = np.cumsum([0] + [len(f) for f in frames[:-1]])
+        stack = frames[0] if len(frames) == 1 else np.concatenate(frames)
+        a = np.concatenate([x + o for x, o in zip(a_idx, offsets, strict=True)])
+        b = np.concatenate([x + o for x, o in zip(b_idx, offsets, strict=True)])
+        before = getattr(self._critic, "vision_encodings", None)
+        if self._indexed:
+            probs = self._critic.compare_set(task, stack, a, b)
+        else:
+            probs = self._critic.compare(task, stack[a], stack[b])
+        after = getattr(self._critic, "vision_encodings", None)
+        probs = np.asarray(probs, dtype=np.float64).reshape(-1)
+        if probs.shape != a.shape:
+            raise ValueError(f"critic backend returned {probs.size} probabilities for {a.size} pairs")
+        delta = None if before is None or after is None else int(after - before)
+        return probs, delta
+
+    def _account(self, i: int, a: np.ndarray, b: np.ndarray, counted: bool) -> None:
+        pairs = len(a)
+        # An indexed backend encodes each distinct frame a request uses once; a plain one, 2 per pair.
+        enc = len(np.union1d(a, b)) if self._indexed else 2 * pairs
+        self._requests += 1
+        self._pairs += pairs
+        self._m_pairs.inc(pairs)
+        if counted:
+            self._m_enc_req.observe(enc)
+        self._recent_requests.append({"pairs": pairs, "frames": int(len(np.union1d(a, b))),
+                                      "vision_encodings": enc if counted else -1})
+
+    def stats(self) -> dict[str, Any]:
+        """Since start: requests, pairs, batch-size histogram (requests per batch), vision encodings
+        (measured on the backend's counter; -1 per request where the backend keeps none)."""
+        return {
+            "requests": self._requests,
+            "pairs": self._pairs,
+            "batches": sum(self._batch_sizes.values()),
+            "batch_sizes": dict(self._batch_sizes),
+            "recent_batch_sizes": list(self._recent_batches),
+            "max_batch_size_seen": max(self._batch_sizes, default=0),
+            "vision_encodings": self._encodings,
+            "recent_requests": list(self._recent_requests),
+            "indexed": self._indexed,
+        }
+
+    def vision_encodings(self) -> int:
+        """Total images the backend put through its vision tower (0 for a backend that keeps no count)."""
+        return self._encodings
+
+    def __del__(self) -> None:
+        thread = getattr(self, "_thread", None)
+        if thread is not None:
+            thread.shutdown(wait=False, cancel_futures=True)

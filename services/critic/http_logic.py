@@ -1,0 +1,217 @@
+"""Serving logic of the REST critic: decode images by the codec's rules, ask the critic, shape the answer.
+
+No FastAPI here: problems are raised as :class:`FieldError` (a request field, -> 422 with its path) or
+:class:`CriticFailure` (the critic raised or answered nonsense, -> 503 / 500); the router maps them.
+The critic may be sync (called on one dedicated worker thread, so torch state stays on one thread) or
+async (e.g. the Ray Serve handle adapter, awaited directly). A critic with ``compare_set`` gets each
+image once with pair indices.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import binascii
+import inspect
+import io
+import re
+from collections.abc import Awaitable, Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+import numpy as np
+from PIL import Image as PILImage
+
+from services.common.codec import (
+    DEFAULT_LIMITS,
+    JPEG,
+    PNG,
+    RAW_RGB8,
+    CodecError,
+    check_task,
+    image_from_proto,
+)
+from services.common.pb.robocritic.v1 import tensor_pb2
+from services.critic.http_schemas import (
+    MAX_TASK_CHARS,
+    CompareRequest,
+    CompareResponse,
+    ImageIn,
+    Limits,
+    RankRequest,
+    RankResponse,
+)
+from services.orchestrator.selection import all_pairs, pairwise_from_probs, tournament
+
+Loc = tuple[str | int, ...]
+_ENC = {"png": PNG, "jpeg": JPEG, "raw": RAW_RGB8}
+_PIL_FORMAT = {"png": "PNG", "jpeg": "JPEG"}
+
+
+class FieldError(ValueError):
+    """A bad request field: ``loc`` is its path as FastAPI reports it, e.g. ``("body", "images", 2, "data")``."""
+
+    def __init__(self, loc: Loc, msg: str) -> None:
+        super().__init__(f"{'.'.join(map(str, loc))}: {msg}")
+        self.loc, self.msg = loc, msg
+
+
+class CriticFailure(RuntimeError):
+    """The critic raised (``retryable``) or returned malformed output."""
+
+    def __init__(self, message: str, retryable: bool) -> None:
+        super().__init__(message)
+        self.retryable = retryable
+
+
+def _codec_loc(prefix: Loc, field: str) -> Loc:
+    """``"img.width"`` / ``"img.data"`` from the codec -> ``prefix + ("width",)``."""
+    rest = field.split(".", 1)[1] if "." in field else ""
+    parts: list[str | int] = []
+    for name, index in re.findall(r"([^.\[\]]+)|\[(\d+)\]", rest):
+        parts.append(int(index) if index else name)
+    return prefix + tuple(parts)
+
+
+def decode_image(img: ImageIn, loc: Loc, *, max_pixels: int, max_bytes: int) -> np.ndarray:
+    """One request image -> ``uint8 [h, w, 3]``, by ``services.common.codec.image_from_proto``'s rules
+    (declared size checked against the pixel limit and against the encoded header before any pixel is
+    decoded; only the declared format's parser sees the bytes; lossless colour conversions only)."""
+    if len(img.data) > 4 * (max_bytes // 3 + 1):  # before decoding: base64 is 4/3 of the bytes
+        raise FieldError(loc + ("data",), f"is over the limit of {max_bytes} bytes per image")
+    try:
+        data = base64.b64decode(img.data, validate=True)
+    except (binascii.Error, ValueError):
+        raise FieldError(loc + ("data",), "is not valid base64 (standard alphabet, padded)") from None
+    width, height = img.width, img.height
+    if img.encoding == "raw":
+        if width is None:
+            raise FieldError(loc + ("width",), "is required for raw images")
+        if height is None:
+            raise FieldError(loc + ("height",), "is required for raw images")
+    elif width is None or height is None:
+        # Read the size from the header (no pixel is decoded); the codec then checks it again.
+        try:
+            with PILImage.open(io.BytesIO(data), formats=[_PIL_FORMAT[img.encoding]]) as pil:
+                w, h = pil.size
+        except PILImage.DecompressionBombError:
+            raise FieldError(loc + ("data",), "header declares an image too large to decode") from None
+        except Exception:
+            raise FieldError(loc + ("data",), f"is not a decodable {img.encoding.upper()} image") from None
+        width, height = width or w, height or h
+        if width * height > max_pixels:
+            raise FieldError(loc, f"image is {width}x{height} = {width * height} pixels, over the limit of {max_pixels}")
+    msg = tensor_pb2.Image(encoding=_ENC[img.encoding], width=width, height=height, data=data)
+    try:
+        return image_from_proto(msg, "img", max_pixels=max_pixels, max_bytes=max_bytes)
+    except CodecError as exc:
+        raise FieldError(_codec_loc(loc, exc.field), exc.message) from None
+
+
+class CriticService:
+    """``compare`` and ``rank`` over one critic, with the server's limits."""
+
+    def __init__(
+        self,
+        critic: Any,
+        *,
+        max_images: int,
+        max_image_pixels: int,
+        max_body_bytes: int,
+        max_image_bytes: int = DEFAULT_LIMITS.max_image_bytes,
+        ready: Callable[[], Awaitable[bool]] | None = None,
+    ) -> None:
+        self.critic = critic
+        self.limits = Limits(max_images=max_images, max_image_pixels=max_image_pixels,
+                             max_image_bytes=min(max_image_bytes, max_body_bytes), max_body_bytes=max_body_bytes)
+        self._ready = ready
+        self._thread: ThreadPoolExecutor | None = None
+
+    @classmethod
+    def from_settings(cls, critic: Any, settings: Any, **kw: Any) -> CriticService:
+        return cls(critic, max_images=settings.critic.max_images, max_image_pixels=settings.critic.max_image_pixels,
+                   max_body_bytes=settings.http.max_body_bytes, **kw)
+
+    # ---- decoding -------------------------------------------------------------------------------
+    def _task(self, task: str) -> str:
+        try:
+            return check_task(task, max_chars=MAX_TASK_CHARS)
+        except CodecError as exc:
+            raise FieldError(("body", "task"), exc.message) from None
+
+    def _decode_all(self, images: list[tuple[ImageIn, Loc]]) -> np.ndarray:
+        lim = self.limits
+        out = [decode_image(img, loc, max_pixels=lim.max_image_pixels, max_bytes=lim.max_image_bytes)
+               for img, loc in images]
+        h, w = out[0].shape[:2]
+        for arr, (_, loc) in zip(out[1:], images[1:], strict=True):
+            if arr.shape[:2] != (h, w):
+                raise FieldError(loc, f"is {arr.shape[1]}x{arr.shape[0]}; all images must have the size of "
+                                      f"the first ({w}x{h})")
+        return np.stack(out)
+
+    async def _decode(self, images: list[tuple[ImageIn, Loc]]) -> np.ndarray:
+        return await asyncio.to_thread(self._decode_all, images)  # PNG/JPEG decoding off the event loop
+
+    # ---- the critic -----------------------------------------------------------------------------
+    async def _call(self, name: str, *args: Any) -> np.ndarray:
+        fn = getattr(self.critic, name)
+        try:
+            if inspect.iscoroutinefunction(fn):
+                out = await fn(*args)
+            else:
+                if self._thread is None:
+                    self._thread = ThreadPoolExecutor(1, thread_name_prefix="rest-critic")
+                out = await asyncio.get_running_loop().run_in_executor(self._thread, lambda: fn(*args))
+                if inspect.isawaitable(out):
+                    out = await out
+        except Exception as exc:
+            raise CriticFailure(f"critic failed ({type(exc).__name__})", retryable=True) from exc
+        return np.asarray(out, dtype=np.float64).reshape(-1)
+
+    async def _judge(self, task: str, frames: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        if callable(getattr(self.critic, "compare_set", None)):
+            probs = await self._call("compare_set", task, frames, a, b)
+        else:
+            probs = await self._call("compare", task, frames[a], frames[b])
+        if probs.shape != a.shape or not np.all(np.isfinite(probs)) or np.any((probs < 0) | (probs > 1)):
+            raise CriticFailure("critic returned malformed probabilities", retryable=False)
+        return probs
+
+    # ---- endpoints ------------------------------------------------------------------------------
+    async def compare(self, req: CompareRequest) -> CompareResponse:
+        task = self._task(req.task)
+        frames = await self._decode([(req.a, ("body", "a")), (req.b, ("body", "b"))])
+        p = float((await self._judge(task, frames, np.array([0]), np.array([1])))[0])
+        return CompareResponse(prob_b_better=p, preferred="b" if p > 0.5 else "a")
+
+    async def rank(self, req: RankRequest) -> RankResponse:
+        task = self._task(req.task)
+        k = len(req.images)
+        if k > self.limits.max_images:
+            raise FieldError(("body", "images"), f"has {k} images, at most {self.limits.max_images} allowed")
+        frames = await self._decode([(img, ("body", "images", i)) for i, img in enumerate(req.images)])
+        i, j = all_pairs(k)
+        a, b = (np.concatenate([i, j]), np.concatenate([j, i])) if req.debias else (i, j)
+        probs = await self._judge(task, frames, a, b)
+        swapped = probs[len(i):] if req.debias else None
+        result = tournament(pairwise_from_probs(k, probs[: len(i)], swapped))
+        return RankResponse(
+            votes=result.votes.tolist(), pairwise=result.pairwise.tolist(), winner=result.winner,
+            margins=result.margins.tolist(), pairs_asked=int(a.size),
+        )
+
+    async def ready(self) -> bool:
+        if self.critic is None:
+            return False
+        if self._ready is None:
+            return True
+        try:
+            return bool(await self._ready())
+        except Exception:
+            return False
+
+    def close(self) -> None:
+        if self._thread is not None:
+            self._thread.shutdown(wait=False, cancel_futures=True)
+            self._thread = None

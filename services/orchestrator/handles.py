@@ -1,0 +1,109 @@
+"""Async ``Policy`` / ``WorldModel`` / ``Critic`` implementations over Ray Serve DeploymentHandles.
+
+The orchestrator builds ``Steerer(PolicyHandle(h1), WorldModelHandle(h2), CriticHandle(h3))`` and runs
+the pure steering core itself; these adapters only translate a verb into ``await handle.<verb>.remote``.
+
+Frames cross once. ``WorldModelHandle.predict`` does not return pixels: it returns the world model
+replica's :class:`~services.worldmodel.deployment.FrameSet` (an object-store reference plus shape), which
+the steering core passes through untouched to ``CriticHandle.compare_set`` (it only does so for critics
+that take frames by index). That adapter hands the reference to the critic deployment as a top-level
+argument, so Ray resolves it inside the critic replica: frames go world-model replica -> critic replica
+without passing through this process. The world model's small reply still arrives here, so a late,
+failing or malformed world model is attributed to the world-model stage (deadline, error, shape check).
+
+Adapter module: it imports ray, so only processes that have ray installed import it (the core does not).
+"""
+
+from __future__ import annotations
+
+import asyncio
+from typing import Any
+
+import numpy as np
+from ray import serve
+from ray.exceptions import RayTaskError
+from ray.serve.handle import DeploymentHandle, DeploymentResponse
+
+from services.common.types import Observation
+from services.worldmodel.deployment import FrameSet
+
+APP_NAME = "robocritic"
+POLICY, WORLDMODEL, CRITIC, INGRESS = "policy", "worldmodel", "critic", "ingress"
+
+
+async def _result(response: DeploymentResponse) -> Any:
+    """Await a handle call. If the step gives up on it (deadline -> cancelled), cancel the request too,
+    so a late call does not keep a replica's queue or batch slot busy for an answer nobody reads. A
+    replica's exception is re-raised as itself (``ValueError: ...``), not as Ray's wrapper, whose text
+    carries the remote traceback (the step's fallback detail must never hold one)."""
+    try:
+        return await response
+    except asyncio.CancelledError:
+        response.cancel()
+        raise
+    except RayTaskError as exc:
+        cause = getattr(exc, "cause", None)
+        if isinstance(cause, Exception):
+            raise cause from None
+        raise
+
+
+class PolicyHandle:
+    def __init__(self, handle: DeploymentHandle) -> None:
+        self.handle = handle
+
+    async def sample(self, obs: Observation, n: int) -> np.ndarray:
+        return await _result(self.handle.sample.remote(obs, int(n)))
+
+
+class WorldModelHandle:
+    """``predict`` returns a :class:`FrameSet` (by reference, the default) or, with
+    ``by_reference=False``, the frames themselves (for critics without ``compare_set``)."""
+
+    def __init__(self, handle: DeploymentHandle, *, by_reference: bool = True) -> None:
+        self.handle, self.by_reference = handle, by_reference
+
+    async def predict(self, obs: Observation, candidates: np.ndarray) -> FrameSet | np.ndarray:
+        cands = np.asarray(candidates)
+        if not self.by_reference:
+            return await _result(self.handle.predict.remote(obs, cands))
+        frames: FrameSet = await _result(self.handle.predict_ref.remote(obs, cands))
+        shape = tuple(frames.shape)
+        if len(shape) != 4 or shape[0] != len(cands) or shape[3] != 3 or frames.dtype != "uint8":
+            raise ValueError(f"world model returned frames of shape {shape} dtype {frames.dtype}")
+        return frames
+
+
+def _top_level(frames: Any) -> Any:
+    """What to pass as the critic call's ``frames`` argument: an object-store reference (resolved by Ray
+    in the critic replica) or a pending DeploymentResponse (ditto), else the array itself."""
+    if isinstance(frames, FrameSet):
+        return frames.ref
+    if isinstance(frames, DeploymentResponse):
+        return frames
+    return np.asarray(frames)
+
+
+class CriticHandle:
+    def __init__(self, handle: DeploymentHandle) -> None:
+        self.handle = handle
+
+    async def compare(self, task: str, frames_a: np.ndarray, frames_b: np.ndarray) -> np.ndarray:
+        return await _result(self.handle.compare.remote(task, np.asarray(frames_a), np.asarray(frames_b)))
+
+    async def compare_set(self, task: str, frames: Any, a_idx: np.ndarray, b_idx: np.ndarray) -> np.ndarray:
+        return await _result(self.handle.compare_set.remote(
+            task, _top_level(frames), np.asarray(a_idx, dtype=np.int64), np.asarray(b_idx, dtype=np.int64)
+        ))
+
+    async def stats(self) -> dict[str, Any]:
+        return await _result(self.handle.stats.remote())
+
+
+def app_handles(app_name: str = APP_NAME) -> tuple[PolicyHandle, WorldModelHandle, CriticHandle]:
+    """Adapters over the deployments of a running app built by ``services.app.build_app``."""
+    return (
+        PolicyHandle(serve.get_deployment_handle(POLICY, app_name)),
+        WorldModelHandle(serve.get_deployment_handle(WORLDMODEL, app_name)),
+        CriticHandle(serve.get_deployment_handle(CRITIC, app_name)),
+    )

@@ -1,0 +1,140 @@
+"""``PolicyDeployment``: the policy as a Ray Serve deployment, batching ``sample`` across sessions.
+
+Concurrent ``sample(obs, n)`` calls (one per robot session) are coalesced by ``@serve.batch``; requests
+with the same ``n`` share one ``sample_many`` call (the Diffusion Policy runs all their candidates in
+the same denoising forwards). A backend without ``sample_many`` is called once per observation. Model
+work runs on one dedicated thread created in ``__init__`` (torch state stays on one thread; the event
+loop keeps accepting requests, which form the next batch).
+
+Arguments and results are plain values (``Observation`` dataclasses, numpy arrays); Ray moves them
+between processes with its own object transfer.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import inspect
+from collections import Counter, deque
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+import numpy as np
+from ray import serve
+from ray.serve import metrics
+
+from services.common.settings import PolicySettings
+from services.common.types import Observation
+from services.policy.factory import make_policy, register_backend
+
+MAX_SAMPLES = 1024  # per request; the steering settings' own bound on N
+
+
+def deployment_options(settings: PolicySettings) -> dict[str, Any]:
+    """Replicas and resources from config; ``max_ongoing_requests`` leaves room for one full batch
+    running and the next one filling (Serve's default of 5 would cap batches at 5)."""
+    return {
+        "num_replicas": settings.num_replicas,
+        "max_ongoing_requests": 2 * settings.max_batch_size,
+        "ray_actor_options": {"num_cpus": settings.num_cpus, "num_gpus": settings.num_gpus},
+    }
+
+
+def _backend_kwargs(settings: PolicySettings) -> dict[str, Any]:
+    if settings.backend == "diffusion":
+        return {"device": "cuda" if settings.num_gpus > 0 else "cpu"}
+    return {}
+
+
+@serve.deployment(name="policy")
+class PolicyDeployment:
+    def __init__(self, settings: PolicySettings, loader: str | Callable[..., Any] | None = None) -> None:
+        if loader is not None:  # a backend registered where the app was built (e.g. a test's)
+            register_backend(settings.backend, loader, replace=True)
+        self._settings = settings
+        self._thread = ThreadPoolExecutor(1, thread_name_prefix="policy")
+        self._policy = self._thread.submit(
+            make_policy, settings.backend, settings.path, **_backend_kwargs(settings)
+        ).result()
+        self._sample_batch.set_max_batch_size(settings.max_batch_size)
+        self._sample_batch.set_batch_wait_timeout_s(settings.batch_wait_timeout_s)
+        self._batch_sizes: Counter[int] = Counter()
+        self._recent: deque[int] = deque(maxlen=256)
+        self._requests = 0
+        self._m_batch = metrics.Histogram(
+            "robocritic_policy_batch_size", "requests per batched policy call",
+            boundaries=[1, 2, 4, 8, 16, 32, 64],
+        )
+        self._m_samples = metrics.Counter("robocritic_policy_samples", "action chunks sampled")
+
+    async def sample(self, obs: Observation, n: int) -> np.ndarray:
+        """``n`` i.i.d. chunks for ``obs``: float32 ``[n, H, D]``."""
+        if not isinstance(obs, Observation):
+            raise TypeError(f"obs must be an Observation, got {type(obs).__name__}")
+        if isinstance(n, bool) or not isinstance(n, int | np.integer) or not 1 <= int(n) <= MAX_SAMPLES:
+            raise ValueError(f"n must be an int in [1, {MAX_SAMPLES}], got {n!r}")
+        out = await self._sample_batch(obs, int(n))
+        if isinstance(out, _Failed):
+            raise out.exc
+        return out
+
+    @serve.batch(max_batch_size=4, batch_wait_timeout_s=0.005)
+    async def _sample_batch(self, observations: list[Observation], ns: list[int]) -> list[Any]:
+        self._record(len(observations))
+        groups: dict[int, list[int]] = {}
+        for i, n in enumerate(ns):
+            groups.setdefault(n, []).append(i)
+        out: list[Any] = [None] * len(observations)
+        for n, idx in groups.items():
+            try:
+                chunks = await self._sample_group([observations[i] for i in idx], n)
+                for i, c in zip(idx, chunks, strict=True):
+                    out[i] = c
+            except Exception as exc:  # one failing group must not fail the other sessions' requests
+                for i in idx:
+                    out[i] = _Failed(exc)
+        self._m_samples.inc(sum(ns))
+        return out
+
+    async def _sample_group(self, observations: list[Observation], n: int) -> list[np.ndarray]:
+        """One backend call for every observation of the group: ``sample_many`` if the backend has it,
+        else ``sample`` per observation; sync backends run on the model thread, async ones are awaited."""
+        many = getattr(self._policy, "sample_many", None)
+        if many is not None:
+            out = await self._call(many, observations, n)
+            return list(np.asarray(out, dtype=np.float32))
+        return [np.asarray(await self._call(self._policy.sample, o, n), dtype=np.float32) for o in observations]
+
+    async def _call(self, fn: Callable[..., Any], *args: Any) -> Any:
+        if inspect.iscoroutinefunction(fn):
+            return await fn(*args)
+        return await asyncio.get_running_loop().run_in_executor(self._thread, lambda: fn(*args))
+
+    def _record(self, size: int) -> None:
+        self._batch_sizes[size] += 1
+        self._recent.append(size)
+        self._requests += size
+        self._m_batch.observe(size)
+
+    def stats(self) -> dict[str, Any]:
+        """Batching figures since start: request count, batch-size histogram, recent sizes, max."""
+        return {
+            "requests": self._requests,
+            "batches": sum(self._batch_sizes.values()),
+            "batch_sizes": dict(self._batch_sizes),
+            "recent_batch_sizes": list(self._recent),
+            "max_batch_size_seen": max(self._batch_sizes, default=0),
+        }
+
+    def __del__(self) -> None:
+        thread = getattr(self, "_thread", None)
+        if thread is not None:
+            thread.shutdown(wait=False, cancel_futures=True)
+
+
+class _Failed:
+    """A per-request failure inside a batch: ``serve.batch`` hands each request its own result, so the
+    exception travels as a value and is raised to that request's caller only."""
+
+    def __init__(self, exc: BaseException) -> None:
+        self.exc = exc

@@ -1,0 +1,147 @@
+"""``WorldModelDeployment``: the world model as a Ray Serve deployment.
+
+``predict(obs, candidates)`` returns the K terminal frames ``[K, h, w, 3]`` uint8; the backend predicts
+the K candidates of a step in parallel (the simulator over its ``workers`` processes; a video model in
+one batched denoising run). ``predict_ref`` does the same but leaves the frames in Ray's object store
+on this replica's node and answers with a small :class:`FrameSet` (reference + shape + dtype): the
+steering loop hands that reference to the critic deployment, so the frames travel world-model replica ->
+critic replica once and never through the orchestrator, while the orchestrator still learns, from the
+small reply, that the world model finished (or failed) and what shape it produced.
+
+All model work runs on ONE thread created in ``__init__``, which also builds the backend: a MuJoCo GL
+context belongs to the thread that created it (renders from any other thread come back black, and
+concurrent calls on one env crash the process), and torch state likes one thread too.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import os
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import ray
+from ray import serve
+from ray.serve import metrics
+
+from services.common.settings import WorldModelSettings
+from services.common.types import Observation
+from services.worldmodel.factory import Loader, make_worldmodel, register_backend
+
+# Requests one replica holds at once: one running on the model thread, the rest queued behind it. More
+# would only move the queue from Serve's router (which can send them to an idle replica) into this one.
+MAX_ONGOING_REQUESTS = 4
+MAX_CANDIDATES = 64  # the steering settings' bound on K
+
+
+@dataclass(frozen=True)
+class FrameSet:
+    """Terminal frames kept in the object store: ``ref`` resolves to a ``shape`` uint8 array. Pass
+    ``ref`` as a top-level argument of a handle call and Ray resolves it inside the receiving replica."""
+
+    ref: ray.ObjectRef
+    shape: tuple[int, ...]
+    dtype: str = "uint8"
+
+    async def resolve(self) -> np.ndarray:
+        """Fetch the frames into this process (e.g. to record them); the steering path never does."""
+        return await self.ref
+
+
+def deployment_options(settings: WorldModelSettings) -> dict[str, Any]:
+    env = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    return {
+        "num_replicas": settings.num_replicas,
+        "max_ongoing_requests": MAX_ONGOING_REQUESTS,
+        "ray_actor_options": {
+            "num_cpus": settings.num_cpus,
+            "num_gpus": settings.num_gpus,
+            "runtime_env": {"env_vars": env},
+        },
+    }
+
+
+def _check_candidates(candidates: Any) -> np.ndarray:
+    c = np.asarray(candidates)
+    if c.ndim != 3 or not 1 <= c.shape[0] <= MAX_CANDIDATES or c.shape[1] < 1 or c.shape[2] < 1:
+        raise ValueError(f"candidates must be [K, H, D] with 1 <= K <= {MAX_CANDIDATES}, got {c.shape}")
+    if c.dtype.kind != "f" or not np.all(np.isfinite(c)):
+        raise ValueError(f"candidates must be finite floats, got dtype {c.dtype}")
+    return c
+
+
+def _writable(a: Any) -> np.ndarray:
+    a = np.asarray(a)
+    return a if a.flags.writeable else a.copy()
+
+
+def _owned(obs: Observation) -> Observation:
+    """Ray hands numpy arguments over zero-copy and read-only; some backends need writable arrays
+    (MuJoCo's ``mj_setState`` rejects a read-only state), so the replica takes its own copies."""
+    return dataclasses.replace(
+        obs,
+        state=_writable(obs.state),
+        images={k: _writable(v) for k, v in (obs.images or {}).items()},
+        extras={k: _writable(v) for k, v in (obs.extras or {}).items()},
+    )
+
+
+def _check_frames(frames: Any, k: int) -> np.ndarray:
+    f = np.asarray(frames)
+    if f.ndim != 4 or f.shape[0] != k or f.shape[3] != 3 or f.dtype != np.uint8:
+        raise ValueError(f"world model backend returned frames {f.shape} {f.dtype}, expected [{k}, h, w, 3] uint8")
+    return f
+
+
+@serve.deployment(name="worldmodel")
+class WorldModelDeployment:
+    def __init__(self, settings: WorldModelSettings, loader: str | Loader | None = None) -> None:
+        if loader is not None:  # a backend registered where the app was built (e.g. a test's)
+            register_backend(settings.backend, loader, replace=True)
+        self._thread = ThreadPoolExecutor(1, thread_name_prefix="worldmodel")
+        self._model = self._thread.submit(make_worldmodel, settings).result()
+        self._requests = 0
+        self._recent_ms: deque[float] = deque(maxlen=256)
+        self._m_latency = metrics.Histogram(
+            "robocritic_worldmodel_predict_ms", "world model predict latency per request (ms)",
+            boundaries=[5, 10, 25, 50, 100, 250, 500, 1000, 2500, 5000, 10000, 30000],
+        )
+
+    async def predict(self, obs: Observation, candidates: np.ndarray) -> np.ndarray:
+        """Terminal frames ``[K, h, w, 3]`` uint8, one per candidate chunk ``[K, H, D]``."""
+        if not isinstance(obs, Observation):
+            raise TypeError(f"obs must be an Observation, got {type(obs).__name__}")
+        cands, obs = _writable(_check_candidates(candidates)), _owned(obs)
+        loop = asyncio.get_running_loop()
+        t0 = loop.time()
+        frames = await loop.run_in_executor(self._thread, self._model.predict, obs, cands)
+        ms = (loop.time() - t0) * 1e3
+        self._m_latency.observe(ms)
+        self._recent_ms.append(ms)
+        self._requests += 1
+        return _check_frames(frames, len(cands))
+
+    async def predict_ref(self, obs: Observation, candidates: np.ndarray) -> FrameSet:
+        """Like ``predict``, but the frames stay in the object store; the reply is a small FrameSet."""
+        frames = await self.predict(obs, candidates)
+        return FrameSet(ref=ray.put(frames), shape=tuple(int(d) for d in frames.shape), dtype=str(frames.dtype))
+
+    def stats(self) -> dict[str, Any]:
+        """Requests served and the backend's recent predict latencies (ms, on the model thread)."""
+        return {"requests": self._requests, "recent_predict_ms": list(self._recent_ms)}
+
+    def __del__(self) -> None:
+        thread, model = getattr(self, "_thread", None), getattr(self, "_model", None)
+        if thread is None:
+            return
+        close = getattr(model, "close", None)
+        if close is not None:
+            try:  # close where it was built: the GL contexts belong to that thread
+                thread.submit(close).result(timeout=10)
+            except Exception:
+                pass
+        thread.shutdown(wait=False, cancel_futures=True)

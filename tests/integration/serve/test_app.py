@@ -1,0 +1,326 @@
+"""The Serve app end to end (services/app.py): real Ray Serve, cheap real backends.
+
+One Ray + Serve per module (cold start ~12 s here): a small registered policy backend (random chunks,
+``sample_many``), the simulator world model in its replica (falls back to a registered frame-painting
+backend where Meta-World is not installed), the VLM critic on the tiny offline checkpoint. Checks:
+cross-session batching coalesces, K vision encodings per step (not 2 * C(K, 2)), the handle adapters
+run ``Steerer.step`` with frames passed by reference, REST through Serve's HTTP proxy, clean shutdown.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import io
+import os
+import shutil
+import socket
+import tempfile
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("RAY_AUTH_MODE", "disabled")
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+ray = pytest.importorskip("ray")
+from ray import serve  # noqa: E402
+
+from services.app import build_app  # noqa: E402
+from services.common.settings import load_settings  # noqa: E402
+from services.common.types import Observation  # noqa: E402
+from services.critic.factory import register_backend as register_critic  # noqa: E402
+from services.orchestrator.handles import APP_NAME, app_handles  # noqa: E402
+from services.orchestrator.steerer import Steerer, StepOptions  # noqa: E402
+from services.policy.factory import register_backend as register_policy  # noqa: E402
+from services.worldmodel.deployment import FrameSet  # noqa: E402
+from services.worldmodel.factory import register_backend as register_worldmodel  # noqa: E402
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(180)]
+
+REPO = Path(__file__).resolve().parents[3]
+try:
+    import metaworld  # noqa: F401
+
+    HAVE_SIM = True
+except ImportError:
+    HAVE_SIM = False
+TASK, IC, SIZE, H, K, N = "push-v3", 104, 64, 32, 4, 16
+
+
+class FakePolicy:
+    """Cheap but real: ``n`` uniform chunks in [-1, 1], seeded by (session, seq), ``sample_many`` too."""
+
+    def __init__(self, path=None, horizon: int = H, action_dim: int = 4) -> None:
+        self.horizon, self.action_dim = horizon, action_dim
+
+    def sample(self, obs, n):
+        return self.sample_many([obs], n)[0]
+
+    def sample_many(self, observations, n):
+        out = []
+        for o in observations:
+            rng = np.random.default_rng([sum(o.session_id.encode()), o.seq])
+            out.append(rng.uniform(-1, 1, (n, self.horizon, self.action_dim)).astype(np.float32))
+        return np.stack(out)
+
+
+def tiny_vlm_critic(path, **kw):
+    """The VLM critic on the tiny offline checkpoint, built inside the critic replica (which imports
+    transformers anyway), so this driver never imports torch."""
+    from services.critic.vlm.critic import VLMCritic
+    from services.critic.vlm.tiny import build_tiny_checkpoint
+
+    if not (Path(path) / "config.json").exists():
+        build_tiny_checkpoint(path)
+    return VLMCritic.from_pretrained(path, **kw)
+
+
+class PaintWorldModel:
+    """Fallback world model without Meta-World: a frame whose colour is the chunk's mean action."""
+
+    def __init__(self, settings) -> None:
+        self.size = settings.image_size
+
+    def predict(self, obs, candidates):
+        level = ((np.asarray(candidates).mean(axis=1)[:, :3] + 1) * 127.5).astype(np.uint8)
+        return np.broadcast_to(level[:, None, None, :], (len(level), self.size, self.size, 3)).copy()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _observation(session: str, seq: int = 0) -> Observation:
+    if not HAVE_SIM:
+        return Observation(task=TASK, state=np.zeros(39, np.float32), session_id=session, seq=seq)
+    from services.sim.env import SimEnv
+
+    rng = np.random.default_rng(seq)
+    with SimEnv(TASK, IC, size=SIZE) as env:
+        s = env.reset()
+        for _ in range(10):
+            s = env.step(rng.uniform(-1, 1, 4))[0]
+        snap = env.snapshot()
+    return Observation(task=TASK, state=s.astype(np.float32), session_id=session, seq=seq,
+                       extras={"sim_state": snap})
+
+
+def _run(awaitable):
+    """Run a coroutine or a DeploymentResponse to completion from this (non-async) test."""
+    return asyncio.run(_awaited(awaitable))
+
+
+async def _awaited(awaitable):
+    return await awaitable
+
+
+@pytest.fixture(scope="module")
+def app(tmp_path_factory):
+    t0 = time.perf_counter()
+    ckpt = tmp_path_factory.mktemp("tiny_vlm")
+    # Registered here, forwarded by build_app to the replicas that build the models.
+    register_policy("fake", FakePolicy, replace=True)
+    register_critic("tiny-vlm", tiny_vlm_critic, replace=True)
+    if not HAVE_SIM:
+        register_worldmodel("paint", PaintWorldModel, replace=True)
+    settings = load_settings(environ={}, overrides={
+        "steering": {"num_samples": N, "num_candidates": K, "horizon": H, "execute_steps": 16},
+        "policy": {"backend": "fake", "path": "", "max_batch_size": 8, "batch_wait_timeout_s": 0.02},
+        "worldmodel": {"backend": "sim" if HAVE_SIM else "paint", "workers": 0, "image_size": SIZE},
+        "critic": {"backend": "tiny-vlm", "path": str(ckpt), "max_batch_size": 8, "batch_wait_timeout_s": 0.02},
+        "http": {"max_body_bytes": 1 << 20},
+    })
+    temp = tempfile.mkdtemp(prefix="ray-", dir="/tmp")  # short: Ray's socket paths have a length limit
+    port = _free_port()
+    env_vars = {"RAY_AUTH_MODE": "disabled", "OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ["MUJOCO_GL"],
+                "HF_HUB_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false",
+                "PYTHONPATH": str(REPO)}  # replicas import this module for the registered backends
+    ray.init(num_cpus=2, _temp_dir=temp, include_dashboard=False, log_to_driver=False,
+             runtime_env={"env_vars": env_vars})
+    t_init = time.perf_counter() - t0
+    serve.start(http_options={"host": "127.0.0.1", "port": port})
+    t_start = time.perf_counter() - t0
+    serve.run(build_app(settings), name=APP_NAME, route_prefix="/")
+    ready_s = time.perf_counter() - t0
+    print(f"\n[serve] app ready in {ready_s:.1f} s (ray.init {t_init:.1f}, serve.start {t_start - t_init:.1f}, "
+          f"serve.run {ready_s - t_start:.1f}; sim={HAVE_SIM})")
+    yield SimpleNamespace(settings=settings, url=f"http://127.0.0.1:{port}", port=port, obs=_observation("s0"))
+    if ray.is_initialized():
+        serve.shutdown()
+        ray.shutdown()
+    shutil.rmtree(temp, ignore_errors=True)
+
+
+def test_policy_batches_across_sessions(app):
+    policy, _, _ = app_handles()
+    before = _run(policy.handle.stats.remote())
+    observations = [Observation(task=TASK, state=np.zeros(39, np.float32), session_id=f"s{i}", seq=i)
+                    for i in range(8)]
+
+    async def many():
+        return await asyncio.gather(*(policy.sample(o, N) for o in observations))
+
+    out = _run(many())
+    assert [o.shape for o in out] == [(N, H, 4)] * 8
+    assert not np.array_equal(out[0], out[1])  # each session got its own samples
+    after = _run(policy.handle.stats.remote())
+    sizes = after["recent_batch_sizes"][len(before["recent_batch_sizes"]):]
+    print(f"\n[serve] policy batch sizes for 8 concurrent sessions: {sizes}")
+    assert sum(sizes) == 8 and max(sizes) > 1
+
+
+def test_worldmodel_frames_in_replica_are_real(app):
+    _, wm, _ = app_handles()
+    cands = np.random.default_rng(1).uniform(-1, 1, (K, H, 4)).astype(np.float32)
+    frames = _run(wm.handle.predict.remote(app.obs, cands))
+    assert frames.shape == (K, SIZE, SIZE, 3) and frames.dtype == np.uint8
+    assert all(f.std() > 0 for f in frames)  # not the black frames of a GL context on the wrong thread
+    assert not np.array_equal(frames[0], frames[1])
+    ref = _run(wm.predict(app.obs, cands))
+    assert isinstance(ref, FrameSet) and ref.shape == frames.shape
+    assert isinstance(ref.ref, ray.ObjectRef)  # the orchestrator received a reference, not pixels
+    assert np.array_equal(_run(ref.resolve()), frames)  # deterministic backend
+
+
+def test_steer_step_through_handles(app):
+    policy, wm, critic = app_handles()
+    steerer = Steerer(policy, wm, critic, StepOptions.from_settings(app.settings.steering).with_(deadline_s=30.0))
+    c0 = _run(critic.stats())
+    result = _run(steerer.step(app.obs))
+    assert not result.fallback, (result.fallback_reason, result.fallback_detail)
+    assert result.actions.shape == (H, 4) and 0 <= result.chosen_index < K
+    assert result.result is not None and result.result.votes.sum() == K * (K - 1) / 2
+    assert isinstance(result.frames, FrameSet)  # frames went world model -> critic by reference
+    c1 = _run(critic.stats())
+    assert c1["vision_encodings"] - c0["vision_encodings"] == K  # not 2 * C(K, 2) = 12
+    assert c1["recent_requests"][-1] == {"pairs": K * (K - 1) // 2, "frames": K, "vision_encodings": K}
+
+    debiased = _run(steerer.step(app.obs, steerer.options.with_(debias=True)))
+    c2 = _run(critic.stats())
+    assert not debiased.fallback and c2["vision_encodings"] - c1["vision_encodings"] == K
+    assert c2["recent_requests"][-1]["pairs"] == K * (K - 1)
+
+    latencies, stages = [], []
+    for _ in range(5):
+        r = _run(steerer.step(app.obs))
+        assert not r.fallback
+        latencies.append(r.timings_ms["total"])
+        stages.append(r.timings_ms)
+    med = {k: float(np.median([s[k] for s in stages])) for k in stages[0]}
+    backend_ms = float(np.median(_run(wm.handle.stats.remote())["recent_predict_ms"][-5:]))
+    print(f"\n[serve] step latency through Serve (N={N}, K={K}, {SIZE}px, sim={HAVE_SIM}): "
+          f"p50 {np.median(latencies):.0f} ms, max {max(latencies):.0f} ms; per stage p50 "
+          + ", ".join(f"{k} {v:.0f}" for k, v in med.items()) + f"; world model backend alone {backend_ms:.0f}")
+    steerer.close()
+
+
+def test_late_or_failing_models_fall_back_by_stage(app):
+    steerer = Steerer(*app_handles(), StepOptions.from_settings(app.settings.steering))
+    late = _run(steerer.step(app.obs, steerer.options.with_(deadline_s=0.12, deadline_margin_s=0.0)))
+    assert late.fallback and late.fallback_reason in ("world_model_deadline", "critic_deadline")
+    if HAVE_SIM:  # the world model's error reaches the orchestrator in its small reply: named correctly
+        bad = Observation(task=TASK, state=app.obs.state, session_id="s0")  # no sim snapshot
+        failed = _run(steerer.step(bad))
+        assert failed.fallback and failed.fallback_reason == "world_model_error"
+        assert failed.fallback_detail.startswith("ValueError: SimWorldModel needs obs.extras['sim_state']")
+        assert "Traceback" not in failed.fallback_detail and "ray::" not in failed.fallback_detail
+    ok = _run(steerer.step(app.obs))  # cancelled calls left nothing stuck behind
+    assert not ok.fallback
+    steerer.close()
+
+
+def test_critic_batches_pairwise_queries_across_sessions(app):
+    _, _, critic = app_handles()
+    rng = np.random.default_rng(2)
+    sets = [rng.integers(0, 255, (K, SIZE, SIZE, 3), dtype=np.uint8) for _ in range(6)]
+    i, j = np.triu_indices(K, 1)
+    c0 = _run(critic.stats())
+
+    async def many():
+        return await asyncio.gather(*(critic.compare_set(TASK, f, i, j) for f in sets))
+
+    out = _run(many())
+    assert all(o.shape == (len(i),) and np.all((o >= 0) & (o <= 1)) for o in out)
+    c1 = _run(critic.stats())
+    sizes = c1["recent_batch_sizes"][len(c0["recent_batch_sizes"]):]
+    print(f"\n[serve] critic batch sizes for 6 concurrent steps: {sizes}")
+    assert sum(sizes) == 6 and max(sizes) > 1
+    assert c1["vision_encodings"] - c0["vision_encodings"] == 6 * K
+    # Coalescing does not change answers: one request alone gives the same probabilities.
+    alone = _run(critic.compare_set(TASK, sets[0], i, j))
+    np.testing.assert_allclose(alone, out[0], atol=1e-5)
+    # The plain Critic verb through the same queue.
+    p = _run(critic.compare(TASK, sets[0][i], sets[0][j]))
+    np.testing.assert_allclose(p, out[0], atol=1e-5)
+
+
+def _png(arr: np.ndarray) -> dict:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(arr).save(buf, format="PNG")
+    return {"encoding": "png", "data": base64.b64encode(buf.getvalue()).decode()}
+
+
+def test_rest_through_serve_proxy(app):
+    import httpx
+
+    _, wm, _ = app_handles()
+    cands = np.random.default_rng(3).uniform(-1, 1, (K, H, 4)).astype(np.float32)
+    frames = _run(wm.handle.predict.remote(app.obs, cands))
+    with httpx.Client(base_url=app.url, timeout=30) as http:
+        assert http.get("/healthz").json() == {"status": "ok"}
+        assert http.get("/readyz").json() == {"status": "ready"}
+        assert "/v1/critic/rank" in http.get("/openapi.json").json()["paths"]
+        t = time.perf_counter()
+        r = http.post("/v1/critic/rank", json={"task": TASK, "images": [_png(f) for f in frames]})
+        rank_ms = (time.perf_counter() - t) * 1e3
+        assert r.status_code == 200, r.text
+        body = r.json()
+        assert 0 <= body["winner"] < K and sum(body["votes"]) == K * (K - 1) / 2 and body["pairs_asked"] == 6
+        r = http.post("/v1/critic/compare", json={"task": TASK, "a": _png(frames[0]), "b": _png(frames[1])})
+        assert r.status_code == 200 and r.json()["preferred"] in ("a", "b")
+        m = np.array(body["pairwise"])
+        assert r.json()["prob_b_better"] == pytest.approx(m[1, 0], abs=1e-4)
+        r = http.post("/v1/critic/compare", json={"task": TASK, "a": {"encoding": "png", "data": "!!"},
+                                                   "b": _png(frames[1])})
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "a", "data"]
+        big = b'{"task": "' + b"x" * (2 << 20) + b'"}'
+        r = http.post("/v1/critic/rank", content=big, headers={"content-type": "application/json"})
+        assert r.status_code == 413
+    print(f"\n[serve] REST rank of {K} {SIZE}px PNGs through Serve's proxy: {rank_ms:.0f} ms")
+
+
+def test_app_builder_args(tmp_path):
+    from ray.serve import Application
+
+    from services.app import app_builder, settings_from_args
+
+    cfg = tmp_path / "serve.yaml"
+    cfg.write_text("critic:\n  backend: vlm\n  path: /models/critic\npolicy:\n  num_replicas: 3\n")
+    s = settings_from_args({"config": str(cfg), "critic.max_batch_size": "16", "worldmodel": {"num_gpus": 1},
+                            "steering.gripper_dims": "[3]"})
+    assert (s.critic.backend, s.critic.path, s.critic.max_batch_size) == ("vlm", "/models/critic", 16)
+    assert s.policy.num_replicas == 3 and s.worldmodel.num_gpus == 1 and s.steering.gripper_dims == (3,)
+    with pytest.raises(ValueError, match="critic.nope"):
+        settings_from_args({"critic.nope": "1"})
+    assert isinstance(app_builder({"config": str(cfg)}), Application)
+
+
+def test_zz_clean_shutdown(app):
+    t = time.perf_counter()
+    serve.shutdown()
+    ray.shutdown()
+    took = time.perf_counter() - t
+    print(f"\n[serve] serve + ray shutdown in {took:.1f} s")
+    assert not ray.is_initialized()
+    with socket.socket() as s:
+        assert s.connect_ex(("127.0.0.1", app.port)) != 0  # the HTTP proxy is gone
+    assert took < 30
