@@ -87,6 +87,14 @@ class OrchestratorSettings(_Section):
     max_num_samples: int = Field(256, ge=1)
     max_num_candidates: int = Field(16, ge=1)
     max_deadline_s: float = Field(60.0, gt=0)
+    min_deadline_s: float = Field(0.05, gt=0)
+    session_idle_timeout_s: float = Field(600.0, ge=0)
+    # Steps planned at once per orchestrator process, and how many may wait; past that RESOURCE_EXHAUSTED.
+    max_concurrent_steps: int = Field(16, ge=1)
+    max_queued_steps: int = Field(32, ge=0)
+    # Kept back from the caller's gRPC deadline to encode and send the reply.
+    rpc_margin_s: float = Field(0.05, ge=0)
+    drain_grace_s: float = Field(10.0, ge=0)
 
 
 class HttpSettings(_Section):

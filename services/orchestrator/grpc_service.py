@@ -1,0 +1,245 @@
+"""The gRPC adapter: ``robocritic.v1.SteeringService`` protos <-> :class:`SteeringService` calls.
+
+It holds no model and no session state (that is the service's and the session store's); it decodes with
+the codec (every payload checked, nothing unpickled), calls the service and maps its small exceptions to
+status codes. Clients never see a traceback: unexpected errors are logged here with a reference that the
+client's INTERNAL status quotes.
+
+``Session`` (bidirectional): a reader task keeps only the newest observation that has not been planned
+yet; an older one still waiting is dropped (not even decoded) and counted in the next chunk's
+``dropped_observations``. The planner loop always answers the newest observation, so a robot that sends
+faster than the server plans gets fresh plans instead of a growing backlog.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+import uuid
+from typing import Any
+
+import grpc
+import numpy as np
+
+from services.common import codec
+from services.common.pb.robocritic.v1 import observation_pb2, steering_pb2, steering_pb2_grpc
+from services.orchestrator.service import (
+    DeadlineExceeded,
+    InvalidArgument,
+    OpenedSession,
+    ResourceExhausted,
+    SessionNotFound,
+    SteeringService,
+    StepReply,
+    Unavailable,
+)
+from services.orchestrator.sessions import SessionOptions
+
+log = logging.getLogger(__name__)
+
+_CODES: tuple[tuple[type[BaseException], grpc.StatusCode], ...] = (
+    (codec.CodecError, grpc.StatusCode.INVALID_ARGUMENT),
+    (InvalidArgument, grpc.StatusCode.INVALID_ARGUMENT),
+    (SessionNotFound, grpc.StatusCode.NOT_FOUND),
+    (ResourceExhausted, grpc.StatusCode.RESOURCE_EXHAUSTED),
+    (DeadlineExceeded, grpc.StatusCode.DEADLINE_EXCEEDED),
+    (Unavailable, grpc.StatusCode.UNAVAILABLE),
+)
+_OPTION_FIELDS = ("steering", "num_samples", "num_candidates", "deadline_s", "execute_steps", "debias", "seed")
+_OUTCOMES = {steering_pb2.OUTCOME_UNKNOWN: "unknown", steering_pb2.OUTCOME_SUCCESS: "success",
+             steering_pb2.OUTCOME_FAILURE: "failure"}
+_DECODE_IN_THREAD_BYTES = 256 * 1024  # decode big images off the event loop
+
+
+def status_for(exc: BaseException, method: str) -> tuple[grpc.StatusCode, str]:
+    """The status code and client-safe details for an exception (logs unexpected ones with a traceback)."""
+    for cls, code in _CODES:
+        if isinstance(exc, cls):
+            log.debug("%s -> %s: %s", method, code.name, exc)
+            return code, str(exc)[:1000]
+    ref = uuid.uuid4().hex[:12]
+    log.error("%s failed (ref %s)", method, ref, exc_info=exc)
+    return grpc.StatusCode.INTERNAL, f"internal error (ref {ref}); the details are in the server log"
+
+
+def options_from_proto(msg: steering_pb2.SessionOptions) -> dict[str, Any]:
+    d: dict[str, Any] = {"task": msg.task}
+    for name in _OPTION_FIELDS:
+        if msg.HasField(name):
+            d[name] = getattr(msg, name)
+    return d
+
+
+def options_to_proto(o: SessionOptions) -> steering_pb2.SessionOptions:
+    return steering_pb2.SessionOptions(
+        task=o.task, steering=o.steering, num_samples=o.num_samples, num_candidates=o.num_candidates,
+        deadline_s=o.deadline_s, execute_steps=o.execute_steps, debias=o.debias, seed=o.seed,
+    )
+
+
+def opened_to_proto(s: OpenedSession, payload: observation_pb2.PayloadLimits) -> steering_pb2.OpenSessionResponse:
+    lim = s.limits
+    return steering_pb2.OpenSessionResponse(
+        session_id=s.session_id,
+        effective_options=options_to_proto(s.options),
+        limits=steering_pb2.SessionLimits(
+            payload=payload, max_num_samples=lim.max_num_samples, max_num_candidates=lim.max_num_candidates,
+            min_deadline_s=lim.min_deadline_s, max_deadline_s=lim.max_deadline_s,
+            idle_timeout_s=lim.idle_timeout_s,
+        ),
+        action_horizon=s.action_horizon,
+        action_dim=s.action_dim,
+    )
+
+
+def chunk_to_proto(reply: StepReply) -> steering_pb2.ActionChunk:
+    r = reply.result
+    steered = reply.steering and not r.fallback
+    msg = steering_pb2.ActionChunk(
+        seq=reply.seq, session_id=reply.session_id, execute_steps=r.execute_steps,
+        chosen_index=r.chosen_index if steered else -1, fallback=r.fallback,
+        fallback_reason=r.fallback_reason, fallback_detail=r.fallback_detail,
+        dropped_observations=reply.dropped,
+    )
+    msg.actions.CopyFrom(codec.tensor_to_proto(np.asarray(r.actions, np.float32), "actions"))
+    tm = r.timings_ms
+    msg.timings.CopyFrom(steering_pb2.StageTimings(
+        policy_ms=tm.get("policy", 0.0), fps_ms=tm.get("fps", 0.0), world_model_ms=tm.get("world_model", 0.0),
+        critic_ms=tm.get("critic", 0.0), total_ms=reply.total_ms, queue_ms=reply.queue_ms,
+    ))
+    diag = msg.diagnostics
+    diag.num_samples = reply.num_samples
+    if r.candidate_indices is not None:
+        diag.num_candidates = len(r.candidate_indices)
+        diag.candidate_indices.extend(int(i) for i in r.candidate_indices)
+    if r.result is not None:
+        diag.votes.extend(float(v) for v in r.result.votes)
+        diag.pairwise.CopyFrom(codec.tensor_to_proto(np.asarray(r.result.pairwise, np.float32), "pairwise"))
+    return msg
+
+
+def _deadline_at(context: Any, now: float) -> float | None:
+    left = context.time_remaining()
+    return None if left is None else now + float(left)
+
+
+class _Latest:
+    """The newest not-yet-planned observation of one stream, and how many were skipped before it."""
+
+    def __init__(self) -> None:
+        self.item: tuple[observation_pb2.Observation, float] | None = None
+        self.dropped = 0
+        self.eof = False
+        self.error: BaseException | None = None
+        self.ready = asyncio.Event()
+
+    def put(self, msg: observation_pb2.Observation, t: float) -> None:
+        if self.item is not None:
+            self.dropped += 1
+        self.item = (msg, t)
+        self.ready.set()
+
+    async def take(self) -> tuple[observation_pb2.Observation, float, int] | None:
+        while self.item is None and not self.eof:
+            self.ready.clear()
+            await self.ready.wait()
+        if self.error is not None:
+            raise self.error
+        if self.item is None:
+            return None
+        (msg, t), d = self.item, self.dropped
+        self.item, self.dropped = None, 0
+        return msg, t, d
+
+
+class SteeringServicer(steering_pb2_grpc.SteeringServiceServicer):
+    def __init__(
+        self, service: SteeringService, limits: codec.CodecLimits, max_message_bytes: int = 0,
+    ) -> None:
+        self.service, self.limits = service, limits
+        self.payload_limits = limits.to_proto(max_message_bytes)
+
+    async def _decode(self, msg: observation_pb2.Observation) -> Any:
+        if sum(len(img.data) for img in msg.images.values()) > _DECODE_IN_THREAD_BYTES:
+            return await asyncio.to_thread(codec.observation_from_proto, msg, self.limits)
+        return codec.observation_from_proto(msg, self.limits)
+
+    async def OpenSession(self, request: Any, context: Any) -> Any:
+        try:
+            opened = await self.service.open_session(options_from_proto(request.options), request.client_name)
+            return opened_to_proto(opened, self.payload_limits)
+        except Exception as exc:
+            code, details = status_for(exc, "OpenSession")
+        await context.abort(code, details)
+
+    async def Step(self, request: Any, context: Any) -> Any:
+        t = time.monotonic()
+        try:
+            if not request.session_id:
+                raise InvalidArgument("observation.session_id", "is required by Step")
+            obs = await self._decode(request)
+            reply = await self.service.step(request.session_id, obs, received_at=t,
+                                            deadline_at=_deadline_at(context, t))
+            return chunk_to_proto(reply)
+        except Exception as exc:
+            code, details = status_for(exc, "Step")
+        await context.abort(code, details)
+
+    async def Session(self, request_iterator: Any, context: Any) -> Any:
+        latest = _Latest()
+
+        async def read() -> None:
+            try:
+                async for msg in request_iterator:
+                    latest.put(msg, time.monotonic())
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:
+                latest.error = exc
+            finally:
+                latest.eof = True
+                latest.ready.set()
+
+        reader = asyncio.create_task(read())
+        session_id, record = "", None
+        failure: tuple[grpc.StatusCode, str] | None = None
+        try:
+            while True:
+                try:
+                    item = await latest.take()
+                    if item is None:
+                        break
+                    msg, t, dropped = item
+                    if not session_id:
+                        if not msg.session_id:
+                            raise InvalidArgument("observation.session_id", "is required on a stream's first observation")
+                        session_id = msg.session_id
+                    elif msg.session_id and msg.session_id != session_id:
+                        raise InvalidArgument("observation.session_id",
+                                              "differs from the session this stream is bound to")
+                    obs = await self._decode(msg)
+                    reply = await self.service.step(session_id, obs, received_at=t, dropped=dropped,
+                                                    deadline_at=_deadline_at(context, t), session=record)
+                    record = reply.record
+                    out = chunk_to_proto(reply)
+                except Exception as exc:
+                    failure = status_for(exc, "Session")
+                    break
+                yield out
+        finally:
+            reader.cancel()
+        if failure is not None:
+            await context.abort(*failure)
+
+    async def EndSession(self, request: Any, context: Any) -> Any:
+        try:
+            outcome = _OUTCOMES.get(request.outcome)
+            if outcome is None:
+                raise InvalidArgument("outcome", f"unknown Outcome value {request.outcome}")
+            rec = await self.service.end_session(request.session_id, outcome)
+            return steering_pb2.EndSessionResponse(session_id=rec.session_id, steps=rec.steps,
+                                                   fallbacks=rec.fallbacks, dropped_observations=rec.dropped)
+        except Exception as exc:
+            code, details = status_for(exc, "EndSession")
+        await context.abort(code, details)

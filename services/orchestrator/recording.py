@@ -1,0 +1,296 @@
+"""Recording steered sessions as episodes, so a deployment's own rollouts feed critic training.
+
+Every step of a session is buffered on disk under ``<record_dir>/sessions/<sid>/`` (one ``.npz`` per
+re-plan: the observation's image and state, the K candidates, their predicted terminal frames when the
+world model answered, votes, the pairwise matrix, the chosen index, the fallback reason and timings). On
+EndSession the buffer becomes ONE episode in the dataset format (``services/sim/dataset.py``) appended to
+``<record_dir>/episodes/``: kind ``"steered"``, ``success`` from the outcome label, one frame per re-plan
+(``frame_steps`` = cumulative executed steps, i.e. re-plan index x execute_steps) and the steering
+records as ``x_`` extras. Because the buffer is on disk, an orchestrator that restarts (or another replica
+sharing ``record_dir``) still finishes the episode; an episode is never written twice (its session id is
+in the index line's ``meta``).
+
+All disk work runs on one background thread, never on the step's path: a full queue drops the step's
+record (counted in ``dropped_records``), it never blocks planning.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import queue
+import re
+import shutil
+import threading
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from services.sim.dataset import Episode, EpisodeStore, EpisodeWriter
+
+log = logging.getLogger(__name__)
+
+TIMING_NAMES = ("policy", "fps", "world_model", "critic", "total", "queue")
+_SID = re.compile(r"^[A-Za-z0-9_-]{1,128}$")
+_STOP = object()
+
+
+def _u(text: str, n: int = 300) -> np.ndarray:
+    return np.array(str(text)[:n])  # a unicode scalar array (never an object array)
+
+
+def step_arrays(obs: Any, reply: Any) -> dict[str, Any]:
+    """The record of one re-plan, as plain arrays (numpy scalars for scalars)."""
+    r = reply.result
+    steered = reply.steering and not r.fallback
+    out: dict[str, Any] = {
+        "seq": np.int64(reply.seq), "time": np.float64(time.time()),
+        "obs_timestamp": np.float64(obs.timestamp), "task": _u(obs.task, 2000),
+        "obs_state": np.asarray(obs.state, np.float32),
+        "actions": np.asarray(r.actions, np.float32), "execute_steps": np.int32(r.execute_steps),
+        "chosen_index": np.int32(r.chosen_index if steered else -1), "fallback": np.bool_(r.fallback),
+        "fallback_reason": _u(r.fallback_reason), "fallback_detail": _u(r.fallback_detail),
+        "dropped": np.int64(reply.dropped),
+        "timings_ms": np.array([r.timings_ms.get(n, 0.0) for n in TIMING_NAMES[:5]] + [reply.queue_ms], np.float32),
+    }
+    if obs.images:
+        cam = sorted(obs.images)[0]
+        out["camera"], out["obs_image"] = _u(cam), np.asarray(obs.images[cam], np.uint8)
+    if r.candidates is not None:
+        out["candidates"] = np.asarray(r.candidates, np.float32)
+        out["candidate_indices"] = np.asarray(r.candidate_indices, np.int32)
+    if isinstance(r.frames, np.ndarray):  # opaque references (frames left on a remote replica) are skipped
+        out["pred_frames"] = np.asarray(r.frames, np.uint8)
+    if r.result is not None:
+        out["votes"] = np.asarray(r.result.votes, np.float32)
+        out["pairwise"] = np.asarray(r.result.pairwise, np.float32)
+    return out
+
+
+def _stack(items: list[np.ndarray | None], fill: float, dtype: Any) -> np.ndarray:
+    """Stack per-step arrays, padding missing ones (and shorter K) with ``fill``; shapes beyond the
+    first axis must otherwise agree with the first present item."""
+    present = [a for a in items if a is not None]
+    if not present:
+        return np.zeros((len(items), 0), dtype)
+    k = max(a.shape[0] for a in present)
+    tail = present[0].shape[1:]
+    out = np.full((len(items), k, *tail), fill, dtype)
+    for i, a in enumerate(items):
+        if a is not None and a.shape[1:] == tail:
+            out[i, : a.shape[0]] = a
+    return out
+
+
+def build_episode(steps: list[dict[str, Any]], info: dict[str, Any], outcome: str) -> Episode | None:
+    """One ``kind="steered"`` episode from a session's step records (sorted by seq, last one per seq wins)."""
+    by_seq = {int(s["seq"]): s for s in steps}
+    steps = [by_seq[q] for q in sorted(by_seq)]
+    if not steps:
+        return None
+    execs = [int(s["execute_steps"]) for s in steps]
+    replan = np.concatenate([[0], np.cumsum(execs)[:-1]]).astype(np.int32)
+    t = int(sum(execs))
+    actions = np.concatenate([s["actions"][:e] for s, e in zip(steps, execs, strict=True)]).astype(np.float32)
+    newest = [np.asarray(s["obs_state"], np.float32).reshape(-1, s["obs_state"].shape[-1])[-1] for s in steps]
+    states = np.empty((t + 1, newest[0].shape[0]), np.float32)
+    known = np.zeros(t + 1, np.bool_)
+    for r, st in zip(replan, newest, strict=True):  # zero-order hold between re-plans; x_state_known marks truth
+        states[r:] = st
+        known[r] = True
+    successes = np.zeros(t, np.bool_)
+    if outcome == "success" and t:
+        successes[-1] = True
+    imgs = [s.get("obs_image") for s in steps]
+    shape = next((i.shape for i in imgs if i is not None), None)
+    keep = [j for j, i in enumerate(imgs) if i is not None and i.shape == shape]
+    frames = np.stack([np.asarray(imgs[j]) for j in keep]) if keep else np.zeros((0, 1, 1, 3), np.uint8)
+    pred = [s.get("pred_frames") for s in steps]
+    extras: dict[str, np.ndarray] = {
+        "replan_steps": replan, "seq": np.array([int(s["seq"]) for s in steps], np.int64),
+        "chunks": _stack([s["actions"] for s in steps], np.nan, np.float32),
+        "execute_steps": np.array(execs, np.int32),
+        "chosen_index": np.array([int(s["chosen_index"]) for s in steps], np.int32),
+        "fallback": np.array([bool(s["fallback"]) for s in steps], np.bool_),
+        "fallback_reason": np.array([str(s["fallback_reason"]) for s in steps]).astype("<U32"),
+        "candidates": _stack([s.get("candidates") for s in steps], np.nan, np.float32),
+        "candidate_indices": _stack([s.get("candidate_indices") for s in steps], -1, np.int32),
+        "pred_frames": _stack(pred, 0, np.uint8),
+        "pred_frames_valid": np.array([p is not None for p in pred], np.bool_),
+        "votes": _stack([s.get("votes") for s in steps], np.nan, np.float32),
+        "pairwise": _stack([s.get("pairwise") for s in steps], np.nan, np.float32),
+        "timings_ms": np.stack([s["timings_ms"] for s in steps]).astype(np.float32),
+        "dropped": np.array([int(s["dropped"]) for s in steps], np.int64),
+        "obs_timestamp": np.array([float(s["obs_timestamp"]) for s in steps], np.float64),
+        "state_known": known,
+    }
+    task = str(steps[0]["task"]) or str(info.get("options", {}).get("task", ""))
+    meta = {
+        "session_id": info.get("session_id", ""), "outcome": outcome, "client": info.get("client", ""),
+        "options": info.get("options", {}), "camera": str(steps[keep[0]]["camera"]) if keep else "",
+        "steps": len(steps), "fallbacks": int(extras["fallback"].sum()), "dropped": int(extras["dropped"].sum()),
+        "timing_names": list(TIMING_NAMES),
+    }
+    return Episode(
+        task=task, ic=-1, seed=int(info.get("options", {}).get("seed", 0)), kind="steered",
+        states=states, actions=actions.reshape(t, -1), rewards=np.zeros(t, np.float32), successes=successes,
+        frames=frames, frame_steps=replan[keep].astype(np.int32), frame_stride=max(1, execs[0]),
+        extras=extras, meta=meta,
+    )
+
+
+class SessionRecorder:
+    """Buffers steps per session on disk and writes one episode per ended session (background thread)."""
+
+    enabled = True
+
+    def __init__(self, record_dir: str | os.PathLike[str], *, max_pending: int = 256) -> None:
+        self.root = Path(record_dir)
+        self.sessions_dir, self.episodes_dir = self.root / "sessions", self.root / "episodes"
+        self.max_pending = int(max_pending)
+        self.dropped_records = 0
+        self.errors = 0
+        self._q: queue.Queue[Any] = queue.Queue()
+        self._thread: threading.Thread | None = None
+        self._lock = threading.Lock()
+        self._finished: deque[str] = deque(maxlen=4096)  # sessions already written: late steps are ignored
+
+    # ---------------------------------------------------------------------- called from the service
+
+    def open(self, rec: Any) -> None:
+        self._put(("info", rec))
+
+    def record_step(self, rec: Any, obs: Any, reply: Any) -> None:
+        if self._q.qsize() >= self.max_pending:
+            self.dropped_records += 1
+            log.warning("recording queue full: dropped the record of %s seq %d", rec.session_id, reply.seq)
+            return
+        self._put(("step", rec, obs, reply))
+
+    def finish(self, rec: Any, outcome: str | None) -> None:
+        """``outcome`` None: take the one an earlier EndSession left in the buffer, else "unknown". A real
+        outcome is written into the buffer at once, so a crash before the episode is written keeps it."""
+        sid = rec.session_id
+        if not _SID.match(sid):
+            return
+        if outcome is not None:
+            d = self.sessions_dir / sid
+            d.mkdir(parents=True, exist_ok=True)
+            self._write_json(d / "end.json", {"outcome": outcome, "info": self._info(rec)})
+        self._put(("finish", rec, outcome))
+
+    def pending_sessions(self, older_than_s: float = 0.0) -> list[str]:
+        if not self.sessions_dir.is_dir():
+            return []
+        now = time.time()
+        return sorted(p.name for p in self.sessions_dir.iterdir()
+                      if p.is_dir() and _SID.match(p.name) and now - p.stat().st_mtime >= older_than_s)
+
+    def drain(self, timeout: float | None = None) -> bool:
+        """Wait until every queued job is done; False on timeout."""
+        end = None if timeout is None else time.monotonic() + timeout
+        with self._q.all_tasks_done:
+            while self._q.unfinished_tasks:
+                left = None if end is None else end - time.monotonic()
+                if left is not None and left <= 0:
+                    return False
+                self._q.all_tasks_done.wait(left)
+        return True
+
+    def close(self) -> None:
+        if self._thread is not None:
+            self._q.put(_STOP)
+            self._thread.join(timeout=30)
+            self._thread = None
+
+    # ------------------------------------------------------------------------------- worker thread
+
+    def _put(self, job: tuple[Any, ...]) -> None:
+        with self._lock:
+            if self._thread is None or not self._thread.is_alive():
+                self._thread = threading.Thread(target=self._run, name="session-recorder", daemon=True)
+                self._thread.start()
+        self._q.put(job)
+
+    def _run(self) -> None:
+        while True:
+            job = self._q.get()
+            try:
+                if job is _STOP:
+                    return
+                getattr(self, "_do_" + job[0])(*job[1:])
+            except Exception:  # a recording problem must never reach a robot; log it and go on
+                self.errors += 1
+                log.exception("recording job %s failed", job[0] if isinstance(job, tuple) else job)
+            finally:
+                self._q.task_done()
+
+    @staticmethod
+    def _info(rec: Any) -> dict[str, Any]:
+        return {"session_id": rec.session_id, "client": rec.client_name, "options": rec.options.to_dict(),
+                "created": rec.created}
+
+    @staticmethod
+    def _write_json(path: Path, obj: Any) -> None:
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(obj))
+        os.replace(tmp, path)
+
+    def _dir(self, rec: Any) -> Path | None:
+        if not _SID.match(rec.session_id):
+            return None
+        d = self.sessions_dir / rec.session_id
+        d.mkdir(parents=True, exist_ok=True)
+        if not (d / "session.json").exists():
+            self._write_json(d / "session.json", self._info(rec))
+        return d
+
+    def _do_info(self, rec: Any) -> None:
+        self._dir(rec)
+
+    def _do_step(self, rec: Any, obs: Any, reply: Any) -> None:
+        if rec.session_id in self._finished:
+            return
+        d = self._dir(rec)
+        if d is None:
+            return
+        arrays = step_arrays(obs, reply)
+        name = f"step_{int(reply.seq):012d}"
+        tmp = d / f".{name}.tmp.npz"
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)  # type: ignore[arg-type]
+        os.replace(tmp, d / f"{name}.npz")
+
+    def _do_finish(self, rec: Any, outcome: str | None) -> None:
+        self._finished.append(rec.session_id)
+        d = self.sessions_dir / rec.session_id
+        if not d.is_dir():
+            return
+        end = json.loads((d / "end.json").read_text()) if (d / "end.json").exists() else {}
+        info = (json.loads((d / "session.json").read_text()) if (d / "session.json").exists()
+                else end.get("info") or {"session_id": rec.session_id})
+        outcome = outcome or end.get("outcome") or "unknown"
+        if self.episodes_dir.is_dir() and any(
+            m.meta.get("session_id") == rec.session_id for m in EpisodeStore(self.episodes_dir)
+        ):
+            shutil.rmtree(d, ignore_errors=True)  # already written (a crash after append, before clean-up)
+            return
+        steps = []
+        for p in sorted(d.glob("step_*.npz")):
+            with np.load(p, allow_pickle=False) as z:
+                steps.append({k: z[k] for k in z.files})
+        episode = build_episode(steps, info, outcome)
+        if episode is not None:
+            meta = EpisodeWriter(self.episodes_dir).append(episode)
+            log.info("session %s recorded as %s (%d re-plans, outcome %s)", rec.session_id, meta.file,
+                     len(steps), outcome)
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def make_recorder(record_dir: str) -> SessionRecorder | None:
+    """None (recording off) when ``record_dir`` is empty."""
+    return SessionRecorder(record_dir) if record_dir else None

@@ -1,0 +1,229 @@
+"""Building and running the orchestrator's ``grpc.aio`` server.
+
+``build_server(settings, steerer=... | steerer_factory=... | service=...)`` wires the servicer, the
+standard ``grpc.health.v1`` service (SERVING; NOT_SERVING from the start of a graceful drain), server
+reflection, bearer-token auth (an interceptor, when ``orchestrator.auth_token`` is set; health is exempt so
+probes need no secret), TLS (when ``tls_cert`` and ``tls_key`` are set), message size caps and keepalive.
+``serve_forever`` runs it until SIGTERM/SIGINT and then drains: health goes NOT_SERVING, new sessions and
+steps get UNAVAILABLE (clients retry elsewhere), in-flight steps finish within the grace period, recordings
+are flushed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hmac
+import logging
+import signal
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import grpc
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from grpc_health.v1.health import aio as health_aio
+from grpc_reflection.v1alpha import reflection
+
+from services.common.codec import CodecLimits
+from services.common.pb.robocritic.v1 import steering_pb2, steering_pb2_grpc
+from services.orchestrator.grpc_service import SteeringServicer
+from services.orchestrator.recording import make_recorder
+from services.orchestrator.service import SteeringService, resolve_knobs
+from services.orchestrator.sessions import make_session_store
+
+log = logging.getLogger(__name__)
+
+SERVICE_NAME = steering_pb2.DESCRIPTOR.services_by_name["SteeringService"].full_name
+HEALTH_PREFIX = "/grpc.health.v1.Health/"
+
+
+class BearerTokenInterceptor(grpc.aio.ServerInterceptor):
+    """Requires ``authorization: Bearer <token>`` metadata (constant-time compare) on every method except
+    the exempt prefixes. A refused call is answered UNAUTHENTICATED without decoding its request."""
+
+    def __init__(self, token: str, exempt_prefixes: tuple[str, ...] = (HEALTH_PREFIX,)) -> None:
+        if not token:
+            raise ValueError("orchestrator.auth_token: an empty token cannot be enforced")
+        self._expected = f"Bearer {token}".encode()
+        self._exempt = exempt_prefixes
+
+    async def intercept_service(self, continuation: Callable[..., Any], details: Any) -> Any:
+        if details.method.startswith(self._exempt):
+            return await continuation(details)
+        got = None
+        for key, value in details.invocation_metadata or ():
+            if key == "authorization":
+                got = value.encode() if isinstance(value, str) else bytes(value)
+        if got is not None and hmac.compare_digest(got, self._expected):
+            return await continuation(details)
+        handler = await continuation(details)
+        if handler is None:
+            return None
+        reason = "missing 'authorization: Bearer <token>' metadata" if got is None else "invalid bearer token"
+        return _deny(handler, reason)
+
+
+def _deny(handler: Any, reason: str) -> Any:
+    async def deny(request: Any, context: Any) -> Any:
+        await context.abort(grpc.StatusCode.UNAUTHENTICATED, reason)
+
+    ser = handler.response_serializer
+    if handler.request_streaming and handler.response_streaming:
+        return grpc.stream_stream_rpc_method_handler(deny, response_serializer=ser)
+    if handler.request_streaming:
+        return grpc.stream_unary_rpc_method_handler(deny, response_serializer=ser)
+    if handler.response_streaming:
+        return grpc.unary_stream_rpc_method_handler(deny, response_serializer=ser)
+    return grpc.unary_unary_rpc_method_handler(deny, response_serializer=ser)
+
+
+def server_options(orchestrator: Any) -> list[tuple[str, Any]]:
+    n = int(orchestrator.max_message_bytes)
+    return [
+        ("grpc.max_receive_message_length", n),
+        ("grpc.max_send_message_length", n),
+        ("grpc.keepalive_time_ms", 60_000),  # ping idle robots; a dead link is found within ~80 s
+        ("grpc.keepalive_timeout_ms", 20_000),
+        ("grpc.keepalive_permit_without_calls", 1),
+        ("grpc.http2.min_ping_interval_without_data_ms", 10_000),  # clients may ping every >= 10 s
+        ("grpc.http2.max_ping_strikes", 2),
+        ("grpc.so_reuseport", 0),  # a taken port is an error, not a silently shared one
+    ]
+
+
+def codec_limits(orchestrator: Any) -> CodecLimits:
+    cap = int(orchestrator.max_message_bytes)
+    d = CodecLimits()
+    return CodecLimits(max_tensor_bytes=min(d.max_tensor_bytes, cap), max_image_bytes=min(d.max_image_bytes, cap))
+
+
+def _credentials(orchestrator: Any) -> grpc.ServerCredentials | None:
+    cert, key = orchestrator.tls_cert, orchestrator.tls_key
+    if bool(cert) != bool(key):
+        missing = "orchestrator.tls_key" if cert else "orchestrator.tls_cert"
+        raise ValueError(f"{missing}: TLS needs both tls_cert and tls_key")
+    if not cert:
+        return None
+    return grpc.ssl_server_credentials([(Path(key).read_bytes(), Path(cert).read_bytes())])
+
+
+class OrchestratorServer:
+    """A built server: ``server`` (the ``grpc.aio.Server``), the bound ``port``, the ``service``."""
+
+    def __init__(self, server: grpc.aio.Server, port: int, service: SteeringService,
+                 health: health_aio.HealthServicer, settings: Any) -> None:
+        self.server, self.port, self.service, self.health, self.settings = server, port, service, health, settings
+        self.tls = bool(settings.orchestrator.tls_cert)
+        self._sweeper: asyncio.Task[None] | None = None
+        self._drained = False
+
+    async def start(self) -> None:
+        await self.server.start()
+        for name in ("", SERVICE_NAME):
+            await self.health.set(name, health_pb2.HealthCheckResponse.SERVING)
+        if self.service.recorder.enabled:
+            self._sweeper = asyncio.create_task(self._sweep())
+        orch = self.settings.orchestrator
+        log.info("orchestrator serving on port %d (tls=%s, auth=%s)", self.port, self.tls, bool(orch.auth_token))
+        if orch.auth_token and not self.tls and orch.host not in ("127.0.0.1", "localhost", "::1"):
+            log.warning("orchestrator.auth_token is set without TLS on %s: the token crosses the network in "
+                        "clear text (set orchestrator.tls_cert and tls_key)", orch.host)
+
+    async def _sweep(self) -> None:
+        idle = float(self.service.store.idle_timeout_s)
+        older = idle if idle > 0 else 3600.0
+        while True:
+            with contextlib.suppress(Exception):
+                await self.service.sweep_recordings(older_than_s=older)
+            await asyncio.sleep(min(60.0, older))
+
+    async def drain(self, grace_s: float | None = None) -> None:
+        """Graceful shutdown: NOT_SERVING, refuse new work with UNAVAILABLE, let in-flight steps finish
+        (at most ``grace_s``), stop the server, flush recordings, close the store."""
+        if self._drained:
+            return
+        self._drained = True
+        grace = float(self.service.knobs["drain_grace_s"] if grace_s is None else grace_s)
+        t0 = time.monotonic()
+        await self.health.enter_graceful_shutdown()
+        self.service.start_draining()
+        if not await self.service.wait_idle(grace):
+            log.warning("drain: %d steps still in flight after %.1f s; cancelling them", self.service.inflight, grace)
+        # Remaining RPCs are idle streams and health watches: give them a moment, then cancel.
+        await self.server.stop(max(0.0, min(1.0, grace - (time.monotonic() - t0))))
+        if self._sweeper is not None:
+            self._sweeper.cancel()
+        await self.service.close()
+        log.info("orchestrator drained in %.2f s", time.monotonic() - t0)
+
+    async def stop(self) -> None:
+        """Immediate stop (tests): no grace."""
+        await self.drain(0.0)
+
+    async def wait_for_termination(self) -> None:
+        await self.server.wait_for_termination()
+
+
+def build_server(
+    settings: Any,
+    *,
+    service: SteeringService | None = None,
+    steerer: Any = None,
+    steerer_factory: Callable[[Any], Any] | None = None,
+    store: Any = None,
+    recorder: Any = None,
+    knobs: dict[str, Any] | None = None,
+) -> OrchestratorServer:
+    """Call from inside the event loop that will run the server. Give ``service``, or a ``steerer`` (or
+    ``steerer_factory(settings)``) from which a service is built with the configured session store and
+    recorder (``store``/``recorder`` override those; ``knobs`` override ``service.DEFAULTS``)."""
+    orch = settings.orchestrator
+    if service is None:
+        if steerer is None:
+            if steerer_factory is None:
+                raise ValueError("build_server needs service=, steerer= or steerer_factory=")
+            steerer = steerer_factory(settings)
+        k = resolve_knobs(orch, knobs)
+        store = store or make_session_store(orch, float(k["session_idle_timeout_s"]))
+        service = SteeringService(steerer, store, settings, recorder or make_recorder(orch.record_dir), knobs=k)
+    interceptors = [BearerTokenInterceptor(orch.auth_token)] if orch.auth_token else []
+    server = grpc.aio.server(interceptors=interceptors, options=server_options(orch))
+    limits = codec_limits(orch)
+    steering_pb2_grpc.add_SteeringServiceServicer_to_server(
+        SteeringServicer(service, limits, int(orch.max_message_bytes)), server
+    )
+    health = health_aio.HealthServicer()
+    health_pb2_grpc.add_HealthServicer_to_server(health, server)
+    reflection.enable_server_reflection(
+        (SERVICE_NAME, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME), server
+    )
+    host = f"[{orch.host}]" if ":" in orch.host and not orch.host.startswith("[") else orch.host
+    address = f"{host}:{orch.grpc_port}"
+    creds = _credentials(orch)
+    port = server.add_secure_port(address, creds) if creds else server.add_insecure_port(address)
+    if not port:
+        raise OSError(f"orchestrator: cannot bind {address}")
+    return OrchestratorServer(server, port, service, health, settings)
+
+
+async def serve_forever(settings: Any, **kwargs: Any) -> None:
+    """Serve until SIGTERM or SIGINT, then drain gracefully (``build_server`` arguments in ``kwargs``)."""
+    srv = build_server(settings, **kwargs)
+    await srv.start()
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, stop.set)
+    try:
+        await stop.wait()
+        log.info("signal received: draining")
+    finally:
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.remove_signal_handler(sig)
+        await srv.drain()
+
+
+def run(settings: Any, **kwargs: Any) -> None:
+    asyncio.run(serve_forever(settings, **kwargs))

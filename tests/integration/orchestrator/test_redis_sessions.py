@@ -1,0 +1,167 @@
+"""Sessions in a real Redis: atomic counters and limits across replicas, expiry, and an orchestrator
+restart in the middle of a session (a new server object on a new port, and the same port: the client
+reconnects with backoff)."""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import grpc
+import pytest
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+
+from services.orchestrator.client import RobotClient
+from services.orchestrator.sessions import (
+    RedisSessionStore,
+    SessionLimitReached,
+    SessionOptions,
+    SessionRecord,
+)
+from services.sim.dataset import EpisodeStore
+from tests.unit.orchestrator.fakes import observation, settings
+
+pytestmark = pytest.mark.integration
+
+
+def rec(sid):
+    return SessionRecord(session_id=sid, options=SessionOptions(task="t", seed=4), client_name="c",
+                         created=time.time())
+
+
+def test_store_semantics_across_two_replicas(redis_url):
+    async def main():
+        prefix = "test-" + secrets.token_hex(4)
+        a = RedisSessionStore(redis_url, idle_timeout_s=30, prefix=prefix)
+        b = RedisSessionStore(redis_url, idle_timeout_s=30, prefix=prefix)
+        await asyncio.gather(*[(a if i % 2 else b).create(rec(f"s{i}"), max_sessions=3) for i in range(3)])
+        with pytest.raises(SessionLimitReached):
+            await b.create(rec("s9"), max_sessions=3)
+        assert await a.count() == 3
+        # 40 concurrent step updates from two replicas: none lost.
+        await asyncio.gather(*[(a if i % 2 else b).record_step("s0", seq=i, fallback=i < 10, dropped=2)
+                               for i in range(40)])
+        got = await b.get("s0")
+        assert (got.steps, got.fallbacks, got.dropped, got.last_seq) == (40, 10, 80, 39)
+        assert got.options == SessionOptions(task="t", seed=4) and got.client_name == "c"
+        ended = await a.end("s0")
+        assert ended.steps == 40 and await b.get("s0") is None and await b.end("s0") is None
+        assert await a.record_step("s0", seq=41, fallback=False, dropped=0) is None
+        assert await a.count() == 2
+        for s in (a, b):
+            await s.close()
+
+    asyncio.run(main())
+
+
+def test_idle_sessions_expire(redis_url):
+    async def main():
+        store = RedisSessionStore(redis_url, idle_timeout_s=0.3, prefix="test-" + secrets.token_hex(4))
+        await store.create(rec("x"), max_sessions=1)
+        await asyncio.sleep(0.2)
+        assert await store.record_step("x", seq=0, fallback=False, dropped=0) is not None  # refreshes
+        await asyncio.sleep(0.2)
+        assert await store.get("x") is not None
+        await asyncio.sleep(0.35)
+        assert await store.get("x") is None
+        await store.create(rec("y"), max_sessions=1)  # the expired one no longer counts
+        await store.close()
+
+    asyncio.run(main())
+
+
+def test_orchestrator_restart_mid_session_continues_it(loop_thread, redis_url, tmp_path):
+    s = settings(session_store="redis", redis_url=redis_url, record_dir=str(tmp_path))
+    first = loop_thread.start(s)
+    with RobotClient(f"127.0.0.1:{first.port}") as c:
+        sid = c.open_session(task="push-v3", num_candidates=3).session_id
+        for seq in range(2):
+            c.step(observation(seq), timeout=5)
+    loop_thread.stop(first, grace=1.0)
+
+    # (a) a new server object (a new replica) on another port continues the session.
+    second = loop_thread.start(s)
+    with RobotClient(f"127.0.0.1:{second.port}") as c:
+        c.resume(sid, next_seq=2)
+        ch = c.step(observation(2), timeout=5)
+        assert ch.seq == 2 and len(ch.candidate_indices) == 3  # the session's own options survived
+        port = second.port
+        loop_thread.stop(second, grace=1.0)
+        # (b) the same port comes back while the client is retrying: UNAVAILABLE -> backoff -> success.
+        third = None
+
+        def restart():
+            nonlocal third
+            time.sleep(0.3)
+            orch = s.orchestrator.model_copy(update={"grpc_port": port})
+            third = loop_thread.start(s.model_copy(update={"orchestrator": orch}))
+
+        t = threading.Thread(target=restart)
+        t.start()
+        t0 = time.monotonic()
+        ch = c.step(observation(3), timeout=10)
+        t.join()
+        assert ch.seq == 3 and time.monotonic() - t0 < 5
+        totals = c.end_session("failure")
+    assert totals["steps"] == 4
+    assert third.service.recorder.drain(10)
+    ep = EpisodeStore(tmp_path / "episodes").load(0)  # one episode from the buffers of three servers
+    assert ep.meta["outcome"] == "failure" and list(ep.extras["seq"]) == [0, 1, 2, 3] and not ep.success
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+def _spawn(port, redis_url, record_dir):
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "tests.integration.orchestrator.serve_fake", str(port), redis_url,
+                             str(record_dir)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    with grpc.insecure_channel(f"127.0.0.1:{port}") as ch:
+        stub = health_pb2_grpc.HealthStub(ch)
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                if stub.Check(health_pb2.HealthCheckRequest(), timeout=0.5).status == 1:
+                    return proc
+            except grpc.RpcError:
+                pass
+            if proc.poll() is not None or time.monotonic() > deadline:
+                proc.kill()
+                raise RuntimeError("server process did not come up:\n" + (proc.communicate()[0] or ""))
+            time.sleep(0.1)
+
+
+def test_sigterm_drains_and_a_new_process_continues_the_session(redis_url, tmp_path):
+    port = _free_port()
+    proc = _spawn(port, redis_url, tmp_path)
+    try:
+        with RobotClient(f"127.0.0.1:{port}") as c:
+            sid = c.open_session(task="push-v3").session_id
+            c.step(observation(0), timeout=5)
+            proc.send_signal(signal.SIGTERM)
+            out, _ = proc.communicate(timeout=15)
+            assert proc.returncode == 0, out
+            assert "draining" in out and "drained" in out and "Traceback" not in out
+            proc = _spawn(port, redis_url, tmp_path)
+            c.resume(sid, next_seq=1)
+            assert c.step(observation(1), timeout=5).seq == 1
+            assert c.end_session("success")["steps"] == 2
+        proc.send_signal(signal.SIGTERM)  # the drain flushes the recorder: the episode is on disk after exit
+        proc.communicate(timeout=15)
+        assert proc.returncode == 0
+        ep = EpisodeStore(tmp_path / "episodes").load(0)
+        assert ep.success and ep.meta["session_id"] == sid and list(ep.extras["seq"]) == [0, 1]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()

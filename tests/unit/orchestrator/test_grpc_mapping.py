@@ -1,0 +1,63 @@
+import grpc
+import numpy as np
+
+from services.common.codec import CodecError
+from services.common.pb.robocritic.v1 import steering_pb2
+from services.orchestrator.grpc_service import chunk_to_proto, options_from_proto, status_for
+from services.orchestrator.selection import tournament
+from services.orchestrator.service import (
+    DeadlineExceeded,
+    InvalidArgument,
+    ResourceExhausted,
+    SessionNotFound,
+    StepReply,
+    Unavailable,
+)
+from services.orchestrator.sessions import SessionOptions, SessionRecord
+from services.orchestrator.steerer import StepResult
+
+
+def test_every_domain_error_has_its_status_code_and_unexpected_ones_leak_nothing():
+    cases = [
+        (CodecError("observation.state.data", "contains 1 NaN"), grpc.StatusCode.INVALID_ARGUMENT),
+        (InvalidArgument("options.num_candidates", "K=9 exceeds N=4"), grpc.StatusCode.INVALID_ARGUMENT),
+        (SessionNotFound("unknown session"), grpc.StatusCode.NOT_FOUND),
+        (ResourceExhausted("busy"), grpc.StatusCode.RESOURCE_EXHAUSTED),
+        (DeadlineExceeded("late"), grpc.StatusCode.DEADLINE_EXCEEDED),
+        (Unavailable("draining"), grpc.StatusCode.UNAVAILABLE),
+    ]
+    for exc, code in cases:
+        got, details = status_for(exc, "Step")
+        assert got == code and details == str(exc)
+    try:
+        raise KeyError("secret /etc/passwd")
+    except KeyError as exc:
+        code, details = status_for(exc, "Step")
+    assert code == grpc.StatusCode.INTERNAL
+    assert "secret" not in details and "Traceback" not in details and "ref " in details
+
+
+def test_unset_options_stay_unset():
+    msg = steering_pb2.SessionOptions(task="t", num_samples=8, debias=False)
+    assert options_from_proto(msg) == {"task": "t", "num_samples": 8, "debias": False}
+
+
+def _reply(fallback, steering=True):
+    k = 3
+    res = tournament(np.array([[0.5, 0.2, 0.9], [0.8, 0.5, 0.6], [0.1, 0.4, 0.5]]))
+    r = StepResult(actions=np.zeros((8, 4), np.float32), execute_steps=4, chosen_index=0 if fallback else 1,
+                   fallback=fallback, fallback_reason="critic_deadline" if fallback else "", timings_ms={"policy": 1.0},
+                   candidate_indices=np.arange(k), candidates=np.zeros((k, 8, 4)), result=None if fallback else res)
+    rec = SessionRecord(session_id="s", options=SessionOptions())
+    return StepReply("s", 3, r, steering, 16, 2, 0.5, 9.0, rec)
+
+
+def test_action_chunk_fields():
+    m = chunk_to_proto(_reply(False))
+    assert m.chosen_index == 1 and not m.fallback and m.dropped_observations == 2 and m.seq == 3
+    assert list(m.diagnostics.shape if False else m.diagnostics.pairwise.shape) == [3, 3]
+    assert m.diagnostics.pairwise.dtype == 1 and list(m.diagnostics.candidate_indices) == [0, 1, 2]
+    assert m.timings.total_ms == 9.0 and m.timings.queue_ms == 0.5 and m.timings.policy_ms == 1.0
+    m = chunk_to_proto(_reply(True))
+    assert m.chosen_index == -1 and m.fallback and m.fallback_reason == "critic_deadline"
+    assert not m.diagnostics.HasField("pairwise")

@@ -1,0 +1,170 @@
+import asyncio
+import math
+import time
+
+import numpy as np
+import pytest
+
+from services.orchestrator.service import (
+    DeadlineExceeded,
+    InvalidArgument,
+    ResourceExhausted,
+    SessionNotFound,
+    SteeringService,
+    Unavailable,
+)
+from services.orchestrator.sessions import MemorySessionStore
+from services.orchestrator.steerer import Steerer
+from tests.unit.orchestrator.fakes import (
+    AsyncScalarPolicy,
+    EncodeWorldModel,
+    ScalarPolicy,
+    ValueCritic,
+    observation,
+    settings,
+)
+
+
+def service(policy=None, critic=None, s=None, **knobs):
+    st = Steerer(policy or ScalarPolicy(), EncodeWorldModel(), critic or ValueCritic())
+    return SteeringService(st, MemorySessionStore(60), s or settings(max_sessions=3), knobs=knobs)
+
+
+def run(coro):
+    return asyncio.run(coro)
+
+
+def test_options_default_clamp_and_reject_nonsense():
+    svc = service(s=settings(max_num_samples=32, max_num_candidates=4, max_deadline_s=5.0))
+    o = svc.resolve_options({"task": "push"})
+    assert (o.num_samples, o.num_candidates, o.execute_steps, o.deadline_s, o.steering) == (16, 4, 4, 2.0, True)
+    assert isinstance(o.seed, int)  # a seed is always chosen and reported
+    o = svc.resolve_options({"num_samples": 1000, "num_candidates": 10, "deadline_s": 99.0, "execute_steps": 99,
+                             "seed": 7})
+    assert (o.num_samples, o.num_candidates, o.deadline_s, o.execute_steps, o.seed) == (32, 4, 5.0, 8, 7)
+    assert svc.resolve_options({"num_samples": 2}).num_candidates == 2  # the default K follows a small N
+    for bad, field in [
+        ({"num_samples": 4, "num_candidates": 5}, "options.num_candidates"),
+        ({"num_samples": 0}, "options.num_samples"),
+        ({"execute_steps": -1}, "options.execute_steps"),
+        ({"deadline_s": math.nan}, "options.deadline_s"),
+        ({"deadline_s": -1.0}, "options.deadline_s"),
+        ({"steering": "yes"}, "options.steering"),
+        ({"colour": 1}, "options.colour"),
+    ]:
+        with pytest.raises(InvalidArgument) as e:
+            svc.resolve_options(bad)
+        assert e.value.field == field and str(e.value).startswith(field)
+        assert isinstance(e.value, ValueError)
+
+
+def test_step_runs_the_session_options_and_counts():
+    async def main():
+        svc = service()
+        opened = await svc.open_session({"task": "push", "num_samples": 10, "num_candidates": 3}, "robot")
+        sid = opened.session_id
+        assert opened.action_horizon == 8 and opened.action_dim == 4
+        for seq in range(3):
+            reply = await svc.step(sid, observation(seq))
+            assert reply.result.candidates.shape[0] == 3 and not reply.result.fallback
+            assert reply.num_samples == 10 and reply.record.steps == seq + 1
+        with pytest.raises(InvalidArgument, match="observation.seq"):
+            await svc.step(sid, observation(1))  # older than the last one served
+        rec = await svc.end_session(sid, "success")
+        assert (rec.steps, rec.fallbacks) == (3, 0)
+        with pytest.raises(SessionNotFound):
+            await svc.step(sid, observation(5))
+        with pytest.raises(SessionNotFound):
+            await svc.end_session(sid)
+        with pytest.raises(InvalidArgument, match="outcome"):
+            await svc.end_session(sid, "maybe")
+
+    run(main())
+
+
+def test_max_sessions_is_resource_exhausted():
+    async def main():
+        svc = service()
+        for _ in range(3):
+            await svc.open_session({}, "r")
+        with pytest.raises(ResourceExhausted, match="max_sessions=3"):
+            await svc.open_session({}, "r")
+
+    run(main())
+
+
+def test_caller_deadline_caps_the_session_deadline():
+    async def main():
+        svc = service(critic=ValueCritic(delay=5.0))
+        sid = (await svc.open_session({"deadline_s": 10.0}, "r")).session_id
+        t = time.monotonic()
+        reply = await svc.step(sid, observation(0), received_at=t, deadline_at=t + 0.3)
+        elapsed = time.monotonic() - t
+        assert reply.result.fallback and reply.result.fallback_reason == "critic_deadline"
+        assert elapsed < 0.3 + 0.1  # target 0.26 s; slack for a loaded 2-core CI machine
+        assert reply.record.fallbacks == 1
+        with pytest.raises(DeadlineExceeded):
+            await svc.step(sid, observation(1), received_at=t, deadline_at=time.monotonic() + 0.01)
+
+    run(main())
+
+
+def test_policy_failures_map_to_deadline_and_unavailable():
+    async def main():
+        svc = service(policy=ScalarPolicy(fail=True))
+        sid = (await svc.open_session({}, "r")).session_id
+        with pytest.raises(Unavailable, match="policy failed"):
+            await svc.step(sid, observation(0))
+        svc = service(policy=AsyncScalarPolicy(delay=1.0))
+        sid = (await svc.open_session({"deadline_s": 0.2}, "r")).session_id
+        with pytest.raises(DeadlineExceeded, match="policy did not answer"):
+            await svc.step(sid, observation(0))
+        assert (await svc.store.get(sid)).steps == 0  # a failed step is not counted
+
+    run(main())
+
+
+def test_concurrency_limit_refuses_at_once_beyond_the_queue():
+    async def main():
+        svc = service(policy=AsyncScalarPolicy(delay=0.3), max_concurrent_steps=1, max_queued_steps=1)
+        sid = (await svc.open_session({}, "r")).session_id
+        t = time.monotonic()
+        results = await asyncio.gather(*[svc.step(sid, observation(0)) for _ in range(3)], return_exceptions=True)
+        kinds = sorted(type(r).__name__ for r in results)
+        assert kinds == ["ResourceExhausted", "StepReply", "StepReply"]
+        refused = next(r for r in results if isinstance(r, ResourceExhausted))
+        assert "max_concurrent_steps=1" in str(refused)
+        assert time.monotonic() - t < 1.5
+        assert svc.limiter.active == 0 and svc.limiter.waiting == 0
+
+    run(main())
+
+
+def test_queue_wait_counts_against_the_deadline():
+    async def main():
+        svc = service(policy=AsyncScalarPolicy(delay=0.4), max_concurrent_steps=1, max_queued_steps=4)
+        sid = (await svc.open_session({"deadline_s": 0.3}, "r")).session_id
+        with pytest.raises(ResourceExhausted, match="no planning slot"):
+            await asyncio.gather(svc.step(sid, observation(0)), svc.step(sid, observation(0)))
+
+    # The first step itself exceeds its deadline too; gather raises whichever fails first.
+    with pytest.raises((ResourceExhausted, DeadlineExceeded)):
+        run(main())
+
+
+def test_draining_refuses_new_work_and_waits_for_in_flight_steps():
+    async def main():
+        svc = service(policy=AsyncScalarPolicy(delay=0.3))
+        sid = (await svc.open_session({}, "r")).session_id
+        task = asyncio.create_task(svc.step(sid, observation(0)))
+        await asyncio.sleep(0.05)
+        svc.start_draining()
+        assert not await svc.wait_idle(0.01)
+        with pytest.raises(Unavailable, match="draining"):
+            await svc.step(sid, observation(1))
+        with pytest.raises(Unavailable):
+            await svc.open_session({}, "r")
+        assert await svc.wait_idle(2.0)
+        assert isinstance((await task).result.actions, np.ndarray)
+
+    run(main())
