@@ -6,39 +6,19 @@ another's heavy dependencies. Other packages add theirs with ``register_backend`
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Callable
 from typing import Any
 
+from services.common.registry import Registry
 from services.policy.interface import Policy
 
+Loader = Callable[..., Policy]
+
 # name -> "module:callable"; the callable is called as fn(path, **kw) and returns a Policy.
-_BACKENDS: dict[str, str | Callable[..., Policy]] = {
-    "diffusion": "services.policy.diffusion.checkpoint:load_checkpoint",
-}
-
-
-def register_backend(name: str, loader: str | Callable[..., Policy], *, replace: bool = False) -> None:
-    """Add a backend: ``loader`` is ``fn(path, **kw) -> Policy`` or a ``"module:attr"`` string to it."""
-    if name in _BACKENDS and not replace:
-        raise ValueError(f"policy backend {name!r} already registered")
-    _BACKENDS[name] = loader
-
-
-def get_backend(name: str) -> str | Callable[..., Policy] | None:
-    """The registered loader (string or callable) for ``name``, or None."""
-    return _BACKENDS.get(name)
-
-
-def available_backends() -> list[str]:
-    return sorted(_BACKENDS)
-
-
-def _resolve(loader: str | Callable[..., Policy]) -> Callable[..., Policy]:
-    if callable(loader):
-        return loader
-    module, _, attr = loader.partition(":")
-    return getattr(importlib.import_module(module), attr)
+_REGISTRY = Registry("policy", {"diffusion": "services.policy.diffusion.checkpoint:load_checkpoint"})
+register_backend = _REGISTRY.register
+get_backend = _REGISTRY.get
+available_backends = _REGISTRY.names
 
 
 def make_policy(backend: str, path: str | None = None, **kw: Any) -> Policy:
@@ -48,10 +28,7 @@ def make_policy(backend: str, path: str | None = None, **kw: Any) -> Policy:
     ``kw`` takes ``device`` plus sampler overrides (``num_inference_steps``, ``inference``,
     ``timestep_spacing``).
     """
-    try:
-        loader = _BACKENDS[backend]
-    except KeyError:
-        raise ValueError(f"unknown policy backend {backend!r}; available: {available_backends()}") from None
+    loader = _REGISTRY.load(backend)
     if backend == "diffusion" and path is None:
         raise ValueError("the diffusion backend needs a checkpoint directory (path)")
-    return _resolve(loader)(path, **kw)
+    return loader(path, **kw)

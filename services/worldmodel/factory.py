@@ -10,10 +10,10 @@ The action-conditioned HunyuanVideo-1.5 backend registers itself here as ``"huny
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Callable
 from typing import Any
 
+from services.common.registry import Registry
 from services.common.settings import WorldModelSettings
 from services.worldmodel.interface import WorldModel
 
@@ -27,44 +27,12 @@ def _load_sim(settings: WorldModelSettings, **kw: Any) -> WorldModel:
     return SimWorldModel(camera=settings.camera, size=settings.image_size, workers=settings.workers, **kw)
 
 
-_BACKENDS: dict[str, str | Loader] = {
-    "sim": _load_sim,
-}
-
-
-def register_backend(name: str, loader: str | Loader, *, replace: bool = False) -> None:
-    """Add a backend: ``loader`` is ``fn(settings, **kw) -> WorldModel`` or a ``"module:attr"`` string."""
-    if name in _BACKENDS and not replace:
-        raise ValueError(f"world model backend {name!r} already registered")
-    _BACKENDS[name] = loader
-
-
-def available_backends() -> list[str]:
-    return sorted(_BACKENDS)
-
-
-def get_backend(name: str) -> str | Loader | None:
-    """The registered loader (string or callable) for ``name``, or None: lets an app builder forward a
-    backend registered in its own process to the replicas that build the model."""
-    return _BACKENDS.get(name)
-
-
-def resolve_loader(loader: str | Loader) -> Loader:
-    if callable(loader):
-        return loader
-    module, _, attr = loader.partition(":")
-    obj: Any = importlib.import_module(module)
-    for part in attr.split("."):
-        obj = getattr(obj, part)
-    return obj
+_REGISTRY = Registry("world model", {"sim": _load_sim})
+register_backend = _REGISTRY.register
+get_backend = _REGISTRY.get
+available_backends = _REGISTRY.names
 
 
 def make_worldmodel(settings: WorldModelSettings, **kw: Any) -> WorldModel:
     """``make_worldmodel(settings.worldmodel)``; ``kw`` goes to the backend's loader."""
-    try:
-        loader = _BACKENDS[settings.backend]
-    except KeyError:
-        raise ValueError(
-            f"unknown world model backend {settings.backend!r}; available: {available_backends()}"
-        ) from None
-    return resolve_loader(loader)(settings, **kw)
+    return _REGISTRY.load(settings.backend)(settings, **kw)

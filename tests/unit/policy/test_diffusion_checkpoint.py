@@ -90,7 +90,7 @@ def test_factory_loads_diffusion_with_overrides(tmp_path):
 
 
 def test_factory_accepts_other_backends(monkeypatch):
-    monkeypatch.setattr(factory, "_BACKENDS", dict(factory._BACKENDS))  # keep the registry clean
+    monkeypatch.setattr(factory._REGISTRY, "backends", dict(factory._REGISTRY.backends))  # keep it clean
     name = "test-constant-backend"
     sentinel = object()
     register_backend(name, lambda path, **kw: sentinel)
