@@ -22,9 +22,20 @@ _REGISTRY = Registry("critic", {
     # The small CPU critic trained on the policy's own rollouts (safetensors + config.json).
     "compact": "services.critic.compact:CompactCritic.load",
 })
-register_backend = _REGISTRY.register
-get_backend = _REGISTRY.get
-available_backends = _REGISTRY.names
+
+
+# Plain functions, not bound methods of _REGISTRY: Serve pickles deployment classes by value, and a bound
+# method would carry a copy of the registry into the replica instead of naming this module's.
+def register_backend(name: str, loader: str | Loader, *, replace: bool = False) -> None:
+    _REGISTRY.register(name, loader, replace=replace)
+
+
+def get_backend(name: str) -> str | Loader | None:
+    return _REGISTRY.get(name)
+
+
+def available_backends() -> list[str]:
+    return _REGISTRY.names()
 
 
 def make_critic(backend: str, path: str | None = None, **kw: Any) -> Critic:

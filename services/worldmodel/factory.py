@@ -28,9 +28,20 @@ def _load_sim(settings: WorldModelSettings, **kw: Any) -> WorldModel:
 
 
 _REGISTRY = Registry("world model", {"sim": _load_sim})
-register_backend = _REGISTRY.register
-get_backend = _REGISTRY.get
-available_backends = _REGISTRY.names
+
+
+# Plain functions, not bound methods of _REGISTRY: Serve pickles deployment classes by value, and a bound
+# method would carry a copy of the registry into the replica instead of naming this module's.
+def register_backend(name: str, loader: str | Loader, *, replace: bool = False) -> None:
+    _REGISTRY.register(name, loader, replace=replace)
+
+
+def get_backend(name: str) -> str | Loader | None:
+    return _REGISTRY.get(name)
+
+
+def available_backends() -> list[str]:
+    return _REGISTRY.names()
 
 
 def make_worldmodel(settings: WorldModelSettings, **kw: Any) -> WorldModel:
