@@ -1,7 +1,10 @@
 """The default Meta-World task list and the initial-condition (``ic``) numbering.
 
-The five tasks mirror the paper's RoboCasa atomic tasks (open a drawer, open a door, press a button,
-push an object, pick and place). Change ``DEFAULT_TASKS`` to change the whole suite.
+The five tasks mirror the paper's RoboCasa atomic task types (push an object, pull a lever, use a tool,
+pick and place, fit a part) and were chosen where the embedded Diffusion Policy's base success lies in
+the 20-80% band that leaves steering headroom both ways: drawer-open, door-open and button-press were
+first picks but the policy solves them 90-100% of the time (docs/testbed.md). Change ``DEFAULT_TASKS``
+to change the whole suite.
 
 Initial conditions
 ------------------
@@ -22,11 +25,11 @@ import functools
 from dataclasses import dataclass
 
 DEFAULT_TASKS: tuple[str, ...] = (
-    "drawer-open-v3",
-    "door-open-v3",
-    "button-press-topdown-v3",
     "push-v3",
-    "pick-place-v3",
+    "lever-pull-v3",
+    "hammer-v3",
+    "pick-place-wall-v3",
+    "assembly-v3",
 )
 
 # Natural-language instructions for critic prompts; the critic sees these, not the Meta-World names.
@@ -36,6 +39,12 @@ TASK_DESCRIPTIONS: dict[str, str] = {
     "button-press-topdown-v3": "press the button down from above",
     "push-v3": "push the puck to the goal",
     "pick-place-v3": "pick up the puck and place it at the goal",
+    "shelf-place-v3": "pick up the block and place it on the shelf",
+    "coffee-push-v3": "push the mug under the coffee machine",
+    "lever-pull-v3": "pull the lever up",
+    "assembly-v3": "pick up the nut and fit it over the peg",
+    "hammer-v3": "hammer the nail into the wall",
+    "pick-place-wall-v3": "pick up the puck and place it at the goal behind the wall",
 }
 
 ICS_PER_BLOCK = 50  # MT1 always makes 50 train tasks per (task, seed)
