@@ -188,10 +188,11 @@ class Steerer:
             result = tournament(np.full((1, 1), 0.5))
         else:
             a, b = (np.concatenate([i, j]), np.concatenate([j, i])) if opt.debias else (i, j)
-            if hasattr(self.critic, "compare_set"):  # each frame sent/encoded once, pairs by index
-                answer = await self._call("critic", self.critic.compare_set, obs.task, frames, a, b)
+            critic: Any = self.critic
+            if hasattr(critic, "compare_set"):  # each frame sent/encoded once, pairs by index
+                answer = await self._call("critic", critic.compare_set, obs.task, frames, a, b)
             else:
-                answer = await self._call("critic", self.critic.compare, obs.task, frames[a], frames[b])  # type: ignore[union-attr]
+                answer = await self._call("critic", critic.compare, obs.task, frames[a], frames[b])
             probs = np.asarray(answer, dtype=np.float64).reshape(-1)
             if probs.shape != a.shape:
                 raise ValueError(f"critic returned {probs.shape[0]} probabilities for {len(a)} pairs")
