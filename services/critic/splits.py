@@ -115,6 +115,9 @@ class PairConfig:
     ss_sf_ratio: float | None = 1.0  # the paper's balancing; None = off
     balance_eval: bool = True  # balance test/ood/unseen too, so "overall" mixes kinds as training does
     use_branch: bool = False
+    # Rules whose pairs the critic trains on; evaluation sets always use every rule. ("ss",) is the
+    # paper's success-only ablation: trained without success-failure pairs, tested on both kinds.
+    train_rules: tuple[str, ...] = ("ss", "sf")
     branch_kind: str = "branch"
     min_progress_gap: float = 0.0
     coarse_fraction: float = 0.5
@@ -130,7 +133,7 @@ class PairConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> PairConfig:
         d = dict(d)
-        for k in ("tasks", "kinds", "intervals"):
+        for k in ("tasks", "kinds", "intervals", "train_rules"):
             if d.get(k) is not None:
                 d[k] = tuple(d[k])
         return cls(**d)
@@ -146,11 +149,14 @@ class CriticData:
     train_tasks: tuple[str, ...]
 
 
-def _rule_pairs(store, eps, cfg: PairConfig, seed: int) -> Pairs:
+def _rule_pairs(store, eps, cfg: PairConfig, seed: int, rules: tuple[str, ...] = ("ss", "sf")) -> Pairs:
     # Branch episodes are candidates from a snapshot, not whole trajectories: only the branch rule uses them.
     traj = [i for i in eps if not (cfg.use_branch and store[i].kind == cfg.branch_kind)]
-    parts = [success_success_pairs(store, traj, cfg.intervals),
-             success_failure_pairs(store, traj, pairing=cfg.sf_pairing, start=cfg.sf_start, seed=seed)]
+    parts = []
+    if "ss" in rules:
+        parts.append(success_success_pairs(store, traj, cfg.intervals))
+    if "sf" in rules:
+        parts.append(success_failure_pairs(store, traj, pairing=cfg.sf_pairing, start=cfg.sf_start, seed=seed))
     if cfg.use_branch:
         cands = branch_candidates_from_store(store, eps, kind=cfg.branch_kind)
         parts.append(branch_pairs(cands, min_progress_gap=cfg.min_progress_gap))
@@ -177,7 +183,8 @@ def build_critic_data(store: Sequence[Any], cfg: PairConfig | None = None, split
     groups = {name: split.episodes(store, name, seen) for name in ("train", "val", "test", "ood")}
     groups["unseen"] = unseen
     for k, (name, eps) in enumerate(groups.items()):
-        raw = _rule_pairs(store, eps, cfg, seed=cfg.seed + 101 * k)
+        rules = cfg.train_rules if name in ("train", "val") else ("ss", "sf")
+        raw = _rule_pairs(store, eps, cfg, seed=cfg.seed + 101 * k, rules=rules)
         if name == "train":
             counts = counts_table(store, raw, [i for i in eps if i in traj])
         if name == "train" or cfg.balance_eval:

@@ -153,6 +153,15 @@ def test_build_critic_data_keeps_splits_apart(bars):
     assert all(np.array_equal(again.sets[k].canonical_keys(), v.canonical_keys()) for k, v in data.sets.items())
 
 
+def test_success_only_ablation_trains_without_sf_but_tests_on_both(bars):
+    cfg = PairConfig(tasks=("bar-a",), seed=1, train_rules=("ss",))
+    data = build_critic_data(bars, cfg)
+    assert np.sum(data.sets["train"].kind == SF) == 0 and np.sum(data.sets["train"].kind == SS) > 0
+    assert np.sum(data.sets["val"].kind == SF) == 0
+    assert np.sum(data.sets["test"].kind == SF) > 0 and np.sum(data.sets["test"].kind == SS) > 0
+    assert PairConfig.from_dict(cfg.to_dict()) == cfg
+
+
 def test_pairset_materialises_lazily(bars):
     raw = randomize_order(success_failure_pairs(bars, start=1), seed=0)
     ps = PairSet(bars, raw)
