@@ -15,6 +15,9 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("collect",), "services.sim.collect_cli", "collect labelled policy rollouts (and demonstrations)"),
     (("policy", "train"), "services.policy.cli_train", "train the Diffusion Policy on demonstrations"),
     (("policy", "eval"), "services.policy.cli_eval", "base success (and best-of-K oracle) of a policy"),
+    (("critic", "pairs"), "services.critic.cli_pairs", "the paper's pair sets from labelled rollouts: counts table"),
+    (("critic", "train"), "services.critic.compact_train", "train the compact CPU critic on rollout pairs"),
+    (("critic", "eval"), "services.critic.evaluate", "offline critic accuracy: S-S, S-F, fine/coarse, OOD, unseen"),
 ]
 
 
@@ -30,7 +33,25 @@ def _available() -> list[tuple[tuple[str, ...], str, str]]:
     return out
 
 
-def build_parser() -> argparse.ArgumentParser:
+_VALUED_OPTIONS = ("--config", "--set")
+
+
+def _selected(argv: Sequence[str]) -> tuple[str, ...] | None:
+    """The command path named in ``argv`` (options and their values skipped), if any."""
+    words: list[str] = []
+    skip = False
+    for a in argv:
+        if skip:
+            skip = False
+        elif a in _VALUED_OPTIONS:
+            skip = True
+        elif not a.startswith("-"):
+            words.append(a)
+    paths = [p for p, _, _ in COMMANDS if tuple(words[: len(p)]) == p]
+    return max(paths, key=len) if paths else None
+
+
+def build_parser(argv: Sequence[str] = ()) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="robocritic", description="Test-time steering of robot policies "
                                      "with a learned pairwise critic.")
     parser.add_argument("--config", help="YAML settings file (see docs/configuration.md)")
@@ -38,6 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="override one setting; repeatable (e.g. --set steering.num_samples=50)")
     subs = parser.add_subparsers(dest="command", metavar="COMMAND")
     groups: dict[str, argparse._SubParsersAction] = {}
+    selected = _selected(argv)
     for path, module, help_ in _available():
         target = subs
         if len(path) == 2:
@@ -47,13 +69,15 @@ def build_parser() -> argparse.ArgumentParser:
             target = groups[path[0]]
         p = target.add_parser(path[-1], help=help_, description=help_)
         p.set_defaults(_module=module)
-        # Argument definitions are cheap functions in each command module (no heavy imports at top level).
-        importlib.import_module(module).add_arguments(p)
+        # Only the command being run imports its module (some pull in torch): --help stays fast.
+        if path == selected:
+            importlib.import_module(module).add_arguments(p)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     if not getattr(args, "_module", None):
         parser.print_help()

@@ -15,6 +15,7 @@ import argparse
 import dataclasses
 import json
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -223,12 +224,7 @@ def train_compact(train: PairSet, val: PairSet | None, model: CompactConfig, cfg
     return critic
 
 
-def main(argv: list[str] | None = None) -> int:
-    from services.critic.pairs import format_counts
-    from services.critic.splits import PairConfig, build_critic_data
-    from services.sim.dataset import EpisodeStore
-
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes", required=True, help="EpisodeStore folder of critic rollouts")
     p.add_argument("--out", required=True)
     p.add_argument("--tasks", nargs="*", default=None, help="training tasks (others become unseen-task evals)")
@@ -238,10 +234,23 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--ratio", type=float, default=1.0, help="#S-S : #S-F after balancing (<=0: off)")
     p.add_argument("--branch", action="store_true", help="also use branch pairs (episodes of kind 'branch')")
     p.add_argument("--seed", type=int, default=0)
-    args = p.parse_args(argv)
+    p.add_argument("--success-only", action="store_true",
+                   help="the paper's ablation: train on success-success pairs only")
+
+
+def run(args: argparse.Namespace, settings: Any = None) -> int:
+    from services.critic.pairs import format_counts
+    from services.critic.splits import PairConfig, build_critic_data
+    from services.sim.dataset import EpisodeStore
+
     store = EpisodeStore(args.episodes)
+    if len(store) == 0:
+        print(f"critic train: no episodes in {args.episodes} (--episodes)", file=sys.stderr)
+        return 2
+    torch.set_num_threads(1)
     pcfg = PairConfig(tasks=tuple(args.tasks) if args.tasks else None, seed=args.seed, use_branch=args.branch,
-                      ss_sf_ratio=args.ratio if args.ratio > 0 else None)
+                      ss_sf_ratio=args.ratio if args.ratio > 0 else None,
+                      train_rules=("ss",) if args.success_only else ("ss", "sf"))
     data = build_critic_data(store, pcfg)
     print(format_counts(data.counts))
     print({k: len(v) for k, v in data.sets.items()})
@@ -256,6 +265,12 @@ def main(argv: list[str] | None = None) -> int:
     critic = train_compact(train, val, mcfg, tcfg, out, extra={"pair_config": pcfg.to_dict(), "counts": data.counts})
     print(json.dumps({k: critic.extra[k] for k in ("steps", "stopped_by", "best_val_acc", "step_seconds")}))
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    add_arguments(p)
+    return run(p.parse_args(argv))
 
 
 if __name__ == "__main__":

@@ -225,18 +225,19 @@ def plot_intervals(results: Mapping[str, Mapping[str, Any]], path: str | Path, f
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
+def add_arguments(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--episodes", required=True)
+    ap.add_argument("--critic", required=True, help="checkpoint dir (pair config and split are read from it)")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--max-pairs", type=int, default=None)
+
+
+def run(args: argparse.Namespace, settings: Any = None) -> int:
     from services.critic.compact import CompactCritic
     from services.critic.compact_train import SPLIT_FILE
     from services.critic.splits import ICSplit, PairConfig, build_critic_data
     from services.sim.dataset import EpisodeStore
 
-    ap = argparse.ArgumentParser(description="Offline accuracy of a compact critic checkpoint")
-    ap.add_argument("--episodes", required=True)
-    ap.add_argument("--critic", required=True, help="checkpoint dir (pair config and split are read from it)")
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--max-pairs", type=int, default=None)
-    args = ap.parse_args(argv)
     store, critic = EpisodeStore(args.episodes), CompactCritic.load(args.critic)
     pcfg = PairConfig.from_dict(critic.extra.get("pair_config", {"tasks": list(critic.tasks)}))
     split_file = Path(args.critic) / SPLIT_FILE
@@ -254,6 +255,12 @@ def main(argv: list[str] | None = None) -> int:
     plot_intervals(results, out / "intervals.png")
     print(format_table(results))
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description="Offline accuracy of a compact critic checkpoint")
+    add_arguments(ap)
+    return run(ap.parse_args(argv))
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ from services.cli import COMMANDS, main
 def test_help_lists_every_available_command():
     out = subprocess.run([sys.executable, "-m", "services.cli", "--help"], capture_output=True, text=True,
                          check=True).stdout
-    assert "demo" in out
+    assert all(w in out for w in ("demo", "collect", "policy", "critic"))
     # --help must stay light: no torch import for listing commands.
     code = "import sys, services.cli as c; c.build_parser(); print('torch' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.strip() == "False"
