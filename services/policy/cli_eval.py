@@ -50,8 +50,8 @@ def evaluate(settings: Any, tasks: list[str], ics: range, seeds: int, oracle_ics
     out: dict[str, Any] = {"tasks": {}, "mean": {}}
     for t in tasks:
         out["tasks"][t] = {
-            "base_success": bt[t]["success"], "base_se": bt[t]["se"], "oracle_success": ot[t]["success"],
-            "oracle_se": ot[t]["se"], "episodes": bt[t]["episodes"], "oracle_episodes": ot[t]["episodes"],
+            "base_success": bt[t]["success"], "base_se": _finite(bt[t]["se"]), "oracle_success": ot[t]["success"],
+            "oracle_se": _finite(ot[t]["se"]), "episodes": bt[t]["episodes"], "oracle_episodes": ot[t]["episodes"],
             "max_steps": max_steps.get(t, DEFAULT_MAX_STEPS),
         }
     n = len(tasks)
@@ -69,6 +69,11 @@ def evaluate(settings: Any, tasks: list[str], ics: range, seeds: int, oracle_ics
     return out
 
 
+def _finite(x: float) -> float | None:
+    # One seed has no spread: write null, not NaN (which is not JSON).
+    return x if x == x and abs(x) != float("inf") else None
+
+
 def plot(result: dict[str, Any], path: Path) -> None:
     import matplotlib
 
@@ -79,7 +84,7 @@ def plot(result: dict[str, Any], path: Path) -> None:
     tasks = list(result["tasks"])
     x = np.arange(len(tasks) + 1)
     base = [result["tasks"][t]["base_success"] for t in tasks] + [result["mean"]["base_success"]]
-    se = [result["tasks"][t]["base_se"] for t in tasks] + [0.0]
+    se = [result["tasks"][t]["base_se"] or 0.0 for t in tasks] + [0.0]
     orc = [result["tasks"][t]["oracle_success"] for t in tasks] + [result["mean"]["oracle_success"]]
     fig, ax = plt.subplots(figsize=(9, 4))
     ax.bar(x - 0.2, base, 0.4, yerr=np.nan_to_num(se), capsize=3, label="base policy")
@@ -97,7 +102,8 @@ def plot(result: dict[str, Any], path: Path) -> None:
 def print_table(result: dict[str, Any]) -> None:
     print(f"{'task':28s} {'base':>7s} {'± se':>6s} {'oracle':>7s} {'episodes':>9s}")
     for t, r in result["tasks"].items():
-        print(f"{t:28s} {r['base_success']:7.3f} {r['base_se']:6.3f} {r['oracle_success']:7.3f} {r['episodes']:9d}")
+        se = f"{r['base_se']:6.3f}" if r["base_se"] is not None else f"{'-':>6s}"
+        print(f"{t:28s} {r['base_success']:7.3f} {se} {r['oracle_success']:7.3f} {r['episodes']:9d}")
     m = result["mean"]
     print(f"{'mean':28s} {m['base_success']:7.3f} {'':6s} {m['oracle_success']:7.3f}")
 

@@ -48,11 +48,16 @@ def test_collect_records_labelled_rollouts(workdir, policy_dir, capsys):
 def test_policy_eval_writes_the_baseline_report(workdir, policy_dir):
     out = workdir / "report"
     rc = main(["--set", f"policy.path={policy_dir}", "--set", "steering.num_samples=8", "policy", "eval",
-               "--tasks", TASK, "--ics", "100", "101", "--seeds", "2", "--workers", "0", "--out", str(out)])
+               "--tasks", TASK, "--ics", "100", "101", "--seeds", "1", "--workers", "0", "--out", str(out)])
     assert rc == 0
-    res = json.loads((out / "policy_baseline.json").read_text())
+
+    def no_nan(const):
+        raise AssertionError(f"report holds {const}, which is not JSON")
+
+    res = json.loads((out / "policy_baseline.json").read_text(), parse_constant=no_nan)
     row = res["tasks"][TASK]
-    assert row["episodes"] == 2 and 0.0 <= row["base_success"] <= 1.0 and 0.0 <= row["oracle_success"] <= 1.0
+    assert row["base_se"] is None  # one seed: no spread to report
+    assert row["episodes"] == 1 and 0.0 <= row["base_success"] <= 1.0 and 0.0 <= row["oracle_success"] <= 1.0
     assert set(res["mean"]) >= {"base_success", "oracle_success"} and res["command"].startswith("robocritic")
     assert (out / "policy_baseline.png").stat().st_size > 1000
 
