@@ -27,6 +27,7 @@ from ray import serve
 from ray.serve import metrics
 
 from services.common.codec import CodecError, check_task
+from services.common.replicas import replica_options, torch_device
 from services.common.settings import CriticSettings
 from services.critic.factory import make_critic, register_backend
 
@@ -35,17 +36,11 @@ MAX_PAIRS = MAX_FRAMES * (MAX_FRAMES - 1)  # all ordered pairs: C(K, 2) asked bo
 
 
 def deployment_options(settings: CriticSettings) -> dict[str, Any]:
-    return {
-        "num_replicas": settings.num_replicas,
-        "max_ongoing_requests": 2 * settings.max_batch_size,
-        "ray_actor_options": {"num_cpus": settings.num_cpus, "num_gpus": settings.num_gpus},
-    }
+    return replica_options(settings, 2 * settings.max_batch_size)
 
 
 def _backend_kwargs(settings: CriticSettings) -> dict[str, Any]:
-    if settings.backend == "vlm":
-        return {"device": "cuda" if settings.num_gpus > 0 else "cpu"}
-    return {}
+    return {"device": torch_device(settings)} if settings.backend == "vlm" else {}
 
 
 def _check_stack(frames: Any, name: str, max_n: int) -> np.ndarray:

@@ -23,6 +23,7 @@ import numpy as np
 from ray import serve
 from ray.serve import metrics
 
+from services.common.replicas import replica_options, torch_device
 from services.common.settings import PolicySettings
 from services.common.types import Observation
 from services.policy.factory import make_policy, register_backend
@@ -31,19 +32,13 @@ MAX_SAMPLES = 1024  # per request; the steering settings' own bound on N
 
 
 def deployment_options(settings: PolicySettings) -> dict[str, Any]:
-    """Replicas and resources from config; ``max_ongoing_requests`` leaves room for one full batch
-    running and the next one filling (Serve's default of 5 would cap batches at 5)."""
-    return {
-        "num_replicas": settings.num_replicas,
-        "max_ongoing_requests": 2 * settings.max_batch_size,
-        "ray_actor_options": {"num_cpus": settings.num_cpus, "num_gpus": settings.num_gpus},
-    }
+    """``max_ongoing_requests`` leaves room for one full batch running and the next one filling (Serve's
+    default of 5 would cap batches at 5)."""
+    return replica_options(settings, 2 * settings.max_batch_size)
 
 
 def _backend_kwargs(settings: PolicySettings) -> dict[str, Any]:
-    if settings.backend == "diffusion":
-        return {"device": "cuda" if settings.num_gpus > 0 else "cpu"}
-    return {}
+    return {"device": torch_device(settings)} if settings.backend == "diffusion" else {}
 
 
 @serve.deployment(name="policy")

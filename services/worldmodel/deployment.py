@@ -28,6 +28,7 @@ import ray
 from ray import serve
 from ray.serve import metrics
 
+from services.common.replicas import replica_options
 from services.common.settings import WorldModelSettings
 from services.common.types import Observation
 from services.worldmodel.factory import Loader, make_worldmodel, register_backend
@@ -53,16 +54,8 @@ class FrameSet:
 
 
 def deployment_options(settings: WorldModelSettings) -> dict[str, Any]:
-    env = {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
-    return {
-        "num_replicas": settings.num_replicas,
-        "max_ongoing_requests": MAX_ONGOING_REQUESTS,
-        "ray_actor_options": {
-            "num_cpus": settings.num_cpus,
-            "num_gpus": settings.num_gpus,
-            "runtime_env": {"env_vars": env},
-        },
-    }
+    return replica_options(settings, MAX_ONGOING_REQUESTS,
+                           env_vars={"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")})
 
 
 def _check_candidates(candidates: Any) -> np.ndarray:
