@@ -12,12 +12,14 @@ from collections.abc import Sequence
 # (command path, module defining add_arguments(parser) and run(args, settings), help)
 COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("demo",), "services.demo", "the main job: base vs steered on the embedded default, with a report"),
+    (("serve",), "services.serve_cli", "the orchestrator gRPC API and REST critic over the configured models"),
     (("collect",), "services.sim.collect_cli", "collect labelled policy rollouts (and demonstrations)"),
     (("policy", "train"), "services.policy.cli_train", "train the Diffusion Policy on demonstrations"),
     (("policy", "eval"), "services.policy.cli_eval", "base success (and best-of-K oracle) of a policy"),
     (("critic", "pairs"), "services.critic.cli_pairs", "the paper's pair sets from labelled rollouts: counts table"),
     (("critic", "train"), "services.critic.compact_train", "train the compact CPU critic on rollout pairs"),
     (("critic", "eval"), "services.critic.evaluate", "offline critic accuracy: S-S, S-F, fine/coarse, OOD, unseen"),
+    (("eval", "steering"), "services.sim.steering_eval", "in-loop success: base, oracle and critics on held-out ICs"),
 ]
 
 

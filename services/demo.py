@@ -1,36 +1,253 @@
-"""``robocritic demo``: the main job on the embedded default.
+"""``robocritic demo``: the main job on the embedded default, through the real serving stack.
 
-Until the serving stack and the trained critic land, this runs the largest real end-to-end path there is,
-in process: the trained Diffusion Policy on the default Meta-World tasks, the base policy against
-best-of-K selection (N samples -> FPS to K -> the simulator as world model -> the candidate with the best
-true outcome), on initial conditions the policy never saw.
+It starts ``robocritic serve`` (a separate process: the orchestrator's gRPC server over the trained
+Diffusion Policy, the simulator world model and the compact critic, plus the REST critic), then drives
+simulated Meta-World robots as thin gRPC clients (``services/sim/remote.py``: no models in the robot
+processes) on initial conditions the policy never saw: every episode once with steering off (the base
+policy) and once with steering on, same initial conditions and seeds, one stack. It prints a table
+(success per task, mean, delta, fallbacks, step latency) and writes ``demo.json`` + plots into ``--out``.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import os
+import shlex
+import signal
+import socket
+import subprocess
 import sys
+import tempfile
+import threading
+import time
 from pathlib import Path
 from typing import Any
 
 from services.sim.tasks import DEFAULT_TASKS, EVAL_ICS
 
+READY_PREFIX = "robocritic serve: ready"
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--quick", action="store_true", help="1 initial condition x 1 seed per task (a few minutes)")
-    p.add_argument("--out", default="reports/demo", help="report folder (JSON + plot)")
-    p.add_argument("--workers", type=int, default=2, help="episode worker processes")
+    p.add_argument("--quick", action="store_true", help="2 initial conditions x 1 seed per task (<= 3 minutes)")
+    p.add_argument("--ics", type=int, default=6, help="initial conditions per task (from the evaluation block)")
+    p.add_argument("--seeds", type=int, default=2, help="policy seeds per initial condition")
+    p.add_argument("--tasks", nargs="*", default=list(DEFAULT_TASKS))
+    p.add_argument("--robots", type=int, default=2, help="simulated robots (client processes) at once")
+    p.add_argument("--mode", choices=("embedded", "ray"), default="embedded", help="how the stack serves the models")
+    p.add_argument("--out", default="reports/demo", help="report folder (demo.json, plots, server log)")
+    p.add_argument("--startup-timeout", type=float, default=300.0, help="seconds to wait for the stack")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class ServerProcess:
+    """``robocritic serve`` in a child process with its own settings file; stdout/stderr to a log."""
+
+    def __init__(self, settings: Any, mode: str, log_path: Path) -> None:
+        import yaml
+
+        self.grpc_port, self.http_port = _free_port(), _free_port()
+        cfg = settings.model_dump(mode="json")
+        self._cfg = tempfile.NamedTemporaryFile("w", suffix=".yaml", prefix="robocritic-demo-", delete=False)
+        yaml.safe_dump(cfg, self._cfg)
+        self._cfg.close()
+        cmd = [sys.executable, "-m", "services.cli", "--config", self._cfg.name, "serve", "--mode", mode,
+               "--grpc-port", str(self.grpc_port), "--http-port", str(self.http_port), "--log-level", "WARNING"]
+        env = dict(os.environ, MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"), PYTHONUNBUFFERED="1")
+        self.log = log_path.open("w")
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self.log, text=True, env=env,
+                                     cwd=Path(__file__).resolve().parents[1])
+        self._ready = threading.Event()
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.log.write(line)
+            self.log.flush()
+            if line.startswith(READY_PREFIX):
+                self._ready.set()
+
+    def wait_ready(self, timeout: float) -> bool:
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            if self._ready.wait(0.2):
+                return True
+            if self.proc.poll() is not None:
+                return False
+        return False
+
+    @property
+    def address(self) -> str:
+        return f"127.0.0.1:{self.grpc_port}"
+
+    def stop(self, timeout: float = 30.0) -> int | None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)  # drains in-flight steps
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        self._reader.join(2)
+        self.log.close()
+        os.unlink(self._cfg.name)
+        return self.proc.returncode
+
+
+def summarise(base: list[Any], steered: list[Any], tasks: list[str]) -> dict[str, Any]:
+    import numpy as np
+
+    from services.sim.runner import success_table
+
+    bt, stt = success_table(base), success_table(steered)
+    out: dict[str, Any] = {"tasks": {}, "mean": {}}
+    for t in tasks:
+        out["tasks"][t] = {"base_success": bt[t]["success"], "steered_success": stt[t]["success"],
+                           "base_se": _finite(bt[t]["se"]), "steered_se": _finite(stt[t]["se"]),
+                           "episodes": stt[t]["episodes"]}
+    n = len(tasks)
+    b = sum(out["tasks"][t]["base_success"] for t in tasks) / n
+    s = sum(out["tasks"][t]["steered_success"] for t in tasks) / n
+    out["mean"] = {"base_success": b, "steered_success": s, "delta": s - b}
+    steps = sum(r.replans for r in steered)
+    out["fallback_rate"] = sum(r.fallbacks for r in steered) / steps if steps else 0.0
+    reasons: dict[str, int] = {}
+    for r in steered:
+        for k, v in r.fallback_reasons.items():
+            reasons[k] = reasons.get(k, 0) + v
+    out["fallback_reasons"] = reasons
+    lat = np.asarray([x for r in steered for x in r.step_ms])
+    inside = np.asarray([x for r in steered for x in r.model_ms])
+    base_lat = np.asarray([x for r in base for x in r.step_ms])
+    out["step_latency_ms"] = {"p50": _pct(lat, 50), "p95": _pct(lat, 95), "max": _pct(lat, 100), "steps": int(lat.size)}
+    out["base_step_latency_ms"] = {"p50": _pct(base_lat, 50), "p95": _pct(base_lat, 95), "steps": int(base_lat.size)}
+    out["model_time_ms"] = {"p50": _pct(inside, 50)}
+    return out
+
+
+def _pct(x: Any, q: float) -> float | None:
+    import numpy as np
+
+    return round(float(np.percentile(x, q)), 1) if len(x) else None
+
+
+def _finite(x: float) -> float | None:
+    return x if x == x and abs(x) != float("inf") else None
+
+
+def plot(result: dict[str, Any], latencies: list[float], out_dir: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    tasks = list(result["tasks"])
+    x = np.arange(len(tasks) + 1)
+    names = [t.replace("-v3", "") for t in tasks] + ["mean"]
+    base = [result["tasks"][t]["base_success"] for t in tasks] + [result["mean"]["base_success"]]
+    steer = [result["tasks"][t]["steered_success"] for t in tasks] + [result["mean"]["steered_success"]]
+    bse = [result["tasks"][t]["base_se"] or 0.0 for t in tasks] + [0.0]
+    sse = [result["tasks"][t]["steered_se"] or 0.0 for t in tasks] + [0.0]
+    fig, ax = plt.subplots(figsize=(9, 4))
+    ax.bar(x - 0.2, base, 0.4, yerr=bse, capsize=3, label="base policy")
+    ax.bar(x + 0.2, steer, 0.4, yerr=sse, capsize=3, label="steered (critic, through the stack)")
+    ax.set_xticks(x, names, rotation=20)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success rate")
+    ax.set_title(f"robocritic demo: base vs steered (mean delta {result['mean']['delta']:+.2f})")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(out_dir / "demo.png", dpi=110)
+    plt.close(fig)
+    if latencies:
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        v = np.sort(latencies)
+        ax.plot(v, np.arange(1, len(v) + 1) / len(v))
+        ax.set_xlabel("steered step latency at the robot (ms)")
+        ax.set_ylabel("fraction of steps")
+        ax.set_title("step latency CDF (N=100, K=5)")
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(out_dir / "demo_latency.png", dpi=110)
+        plt.close(fig)
+
+
+def print_table(result: dict[str, Any]) -> None:
+    print(f"{'task':24s} {'base':>6s} {'steered':>8s} {'delta':>7s} {'episodes':>9s}")
+    for t, r in result["tasks"].items():
+        print(f"{t:24s} {r['base_success']:6.2f} {r['steered_success']:8.2f} "
+              f"{r['steered_success'] - r['base_success']:+7.2f} {r['episodes']:9d}")
+    m = result["mean"]
+    print(f"{'mean':24s} {m['base_success']:6.2f} {m['steered_success']:8.2f} {m['delta']:+7.2f}")
+    lat = result["step_latency_ms"]
+    print(f"fallbacks {result['fallback_rate']:.1%} of steered steps {result['fallback_reasons'] or ''}; "
+          f"steered step latency p50 {lat['p50']} ms, p95 {lat['p95']} ms (budget "
+          f"{result['protocol']['deadline_s']:.0f} s)")
 
 
 def run(args: argparse.Namespace, settings: Any) -> int:
-    policy_dir = Path(settings.policy.path)
-    if not (policy_dir / "config.json").is_file():
-        print(f"robocritic demo: no trained policy at {policy_dir} (settings policy.path)", file=sys.stderr)
-        return 2
-    from services.policy.cli_eval import evaluate_and_report
+    for name, section in (("policy", settings.policy), ("critic", settings.critic)):
+        if not (Path(section.path) / "config.json").is_file():
+            print(f"robocritic demo: no trained {name} at {section.path} (settings {name}.path)", file=sys.stderr)
+            return 2
+    from services.sim.tasks import TASK_DESCRIPTIONS
 
-    n_ics, seeds = (1, 1) if args.quick else (4, 2)
-    eval_args = argparse.Namespace(tasks=list(DEFAULT_TASKS), ics=[EVAL_ICS.start, EVAL_ICS.start + n_ics],
-                                   seeds=seeds, oracle_ics=None, oracle_seeds=None, workers=args.workers,
-                                   quick=False)
-    return evaluate_and_report(settings, eval_args, args.out, name="demo")
+    unknown = sorted(set(args.tasks) - set(TASK_DESCRIPTIONS))
+    if not args.tasks or unknown:
+        print(f"robocritic demo: --tasks: unknown {unknown or 'empty'}; known: {sorted(TASK_DESCRIPTIONS)}",
+              file=sys.stderr)
+        return 2
+    n_ics, seeds = (2, 1) if args.quick else (args.ics, args.seeds)
+    if n_ics < 1 or seeds < 1 or args.robots < 1:
+        print("robocritic demo: --ics, --seeds and --robots must be >= 1", file=sys.stderr)
+        return 2
+    from services.sim.protocol import DEFAULT_MAX_STEPS, max_steps_per_task
+    from services.sim.runner import RunSpec, jobs_for, run_jobs, to_dicts
+
+    out_dir = Path(args.out)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    t0 = time.monotonic()
+    server = ServerProcess(settings, args.mode, out_dir / "server.log")
+    try:
+        if not server.wait_ready(args.startup_timeout):
+            print(f"robocritic demo: the stack did not come up (see {out_dir / 'server.log'})", file=sys.stderr)
+            return 1
+        t_up = time.monotonic() - t0
+        print(f"stack up in {t_up:.1f} s ({args.mode}, gRPC {server.address}); driving {args.robots} robots",
+              file=sys.stderr)
+        st = settings.steering
+        common = dict(policy_path=settings.policy.path, selector="remote", address=server.address,
+                      token=settings.orchestrator.auth_token, max_steps=max_steps_per_task(settings.policy.path),
+                      default_max_steps=DEFAULT_MAX_STEPS, camera=settings.worldmodel.camera,
+                      size=settings.worldmodel.image_size, step_timeout_s=st.deadline_s + 5.0,
+                      options={"execute_steps": st.execute_steps})
+        jobs = jobs_for(args.tasks, range(EVAL_ICS.start, EVAL_ICS.start + n_ics), range(seeds))
+        base = run_jobs(RunSpec(steering=False, **common), jobs, args.robots, desc="base (steering off)")
+        steered = run_jobs(RunSpec(steering=True, **common), jobs, args.robots, desc="steered")
+    finally:
+        rc = server.stop()
+    result = summarise(base, steered, list(args.tasks))
+    result["protocol"] = {"mode": args.mode, "ics": [EVAL_ICS.start, EVAL_ICS.start + n_ics], "seeds": seeds,
+                          "robots": args.robots, "num_samples": st.num_samples, "num_candidates": st.num_candidates,
+                          "execute_steps": st.execute_steps, "deadline_s": st.deadline_s,
+                          "critic": settings.critic.backend, "worldmodel": settings.worldmodel.backend}
+    result["wall_s"] = {"startup": round(t_up, 1), "total": round(time.monotonic() - t0, 1)}
+    result["server_exit_code"] = rc
+    result["command"] = "robocritic " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+    (out_dir / "demo.json").write_text(json.dumps(result, indent=1) + "\n")
+    with (out_dir / "episodes.jsonl").open("w") as f:
+        for rec in to_dicts(base) + to_dicts(steered):
+            f.write(json.dumps(rec) + "\n")
+    plot(result, [x for r in steered for x in r.step_ms], out_dir)
+    print_table(result)
+    print(f"wrote {out_dir / 'demo.json'}, demo.png, demo_latency.png, episodes.jsonl", file=sys.stderr)
+    return 0

@@ -150,8 +150,9 @@ class CriticData:
 
 
 def _rule_pairs(store, eps, cfg: PairConfig, seed: int, rules: tuple[str, ...] = ("ss", "sf")) -> Pairs:
-    # Branch episodes are candidates from a snapshot, not whole trajectories: only the branch rule uses them.
-    traj = [i for i in eps if not (cfg.use_branch and store[i].kind == cfg.branch_kind)]
+    # Branch episodes are candidates from a snapshot, not whole trajectories: only the branch rule uses
+    # them, and a critic trained without it ignores them (they may share a store with the rollouts).
+    traj = [i for i in eps if store[i].kind != cfg.branch_kind]
     parts = []
     if "ss" in rules:
         parts.append(success_success_pairs(store, traj, cfg.intervals))
@@ -174,7 +175,7 @@ def build_critic_data(store: Sequence[Any], cfg: PairConfig | None = None, split
     train_tasks = tuple(cfg.tasks) if cfg.tasks is not None else tuple(store_tasks)
     seen = [i for i in all_eps if store[i].task in train_tasks]
     unseen = [i for i in all_eps if store[i].task not in train_tasks]
-    traj = {i for i in all_eps if not (cfg.use_branch and store[i].kind == cfg.branch_kind)}
+    traj = {i for i in all_eps if store[i].kind != cfg.branch_kind}
     if split is None:  # from whole trajectories: a branch episode's states[0] is its snapshot, not the reset
         split = split_ics(store, [i for i in seen if i in traj], val_frac=cfg.val_frac,
                           test_frac=cfg.test_frac, ood_frac=cfg.ood_frac, seed=cfg.seed)

@@ -18,6 +18,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--down-dims", default=None, help="U-Net widths, e.g. 32,64,128")
     p.add_argument("--tasks", nargs="*", default=None, help="tasks to train on (default: all in --demos)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--init", default=None, help="continue from this checkpoint folder (fresh optimiser and schedule)")
+    p.add_argument("--lr", type=float, default=None, help="peak learning rate (default: the paper's 1e-4)")
     p.add_argument("--collect", action="store_true", help="collect the demonstrations first if --demos is empty")
 
 
@@ -50,12 +52,21 @@ def run(args: argparse.Namespace, settings: Any) -> int:
         kw["num_epochs"] = args.epochs
     if args.max_steps is not None:
         kw["max_steps"] = args.max_steps
+    if args.lr is not None:
+        kw["lr"] = args.lr
     if args.down_dims:
         kw["unet"] = UnetConfig(down_dims=tuple(int(x) for x in args.down_dims.split(",")))
     out = Path(args.out or settings.policy.path)
     print(f"training on {len(episodes)} demonstrations "
           f"({', '.join(sorted({e.task for e in episodes}))}) -> {out}", file=sys.stderr)
-    train_policy(episodes, TrainConfig(**kw), out_dir=out, progress=True)
+    if args.init and not (Path(args.init) / "config.json").is_file():
+        print(f"robocritic policy train: no checkpoint at {args.init} (--init)", file=sys.stderr)
+        return 2
+    if args.init and not args.down_dims:
+        from services.policy.diffusion.checkpoint import read_config
+
+        kw["unet"] = read_config(args.init)[0].unet
+    train_policy(episodes, TrainConfig(**kw), out_dir=out, progress=True, init_from=args.init)
     lengths = {}
     for m in (store[i] for i in idx):
         lengths.setdefault(m.task, []).append(m.length)

@@ -24,6 +24,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frame-stride", type=int, default=FRAME_STRIDE, help="control steps between recorded frames")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--demos", action="store_true", help="scripted-expert demonstrations instead of policy rollouts")
+    p.add_argument("--branch", action="store_true",
+                   help="branch episodes: the K candidates of every re-plan rolled out from its snapshot "
+                        "(critic training data from the loop's own distribution; services/sim/branches.py)")
     p.add_argument("--noise-sd", type=float, default=0.1, help="expert action noise (with --demos)")
 
 
@@ -45,11 +48,17 @@ def run(args: argparse.Namespace, settings: Any) -> int:
         from services.sim.runner import RunSpec, jobs_for, run_jobs
 
         ics = range(*args.ics) if args.ics else ROLLOUT_ICS
-        spec = RunSpec(policy_path=settings.policy.path, selector="base",
-                       options={"execute_steps": settings.steering.execute_steps},
+        st = settings.steering
+        options: dict[str, Any] = {"execute_steps": st.execute_steps}
+        if args.branch:
+            options.update(num_samples=st.num_samples, num_candidates=st.num_candidates,
+                           gripper_dims=tuple(st.gripper_dims), gripper_weight=st.gripper_weight)
+        spec = RunSpec(policy_path=settings.policy.path, selector="branch" if args.branch else "base",
+                       options=options,
                        max_steps=max_steps_per_task(settings.policy.path), default_max_steps=DEFAULT_MAX_STEPS,
                        camera=settings.worldmodel.camera, size=settings.worldmodel.image_size,
-                       frame_stride=args.frame_stride, record_dir=str(out), kind="rollout")
+                       frame_stride=args.frame_stride, record_dir=str(out),
+                       kind="branch" if args.branch else "rollout")
         run_jobs(spec, jobs_for(args.tasks, ics, range(args.seeds)), args.workers, desc="collect")
     wall = time.monotonic() - t0
     store = EpisodeStore(out)

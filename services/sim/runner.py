@@ -12,7 +12,7 @@ import multiprocessing as mp
 import os
 import sys
 from collections.abc import Iterable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -30,7 +30,9 @@ class Job:
 @dataclass(frozen=True)
 class RunSpec:
     policy_path: str
-    selector: str = "base"  # "base" | "oracle" | "critic"
+    # "base" | "oracle" | "critic" | "remote" (through an orchestrator) | "branch" (records K candidates'
+    # outcomes per re-plan as branch episodes; see services/sim/branches.py)
+    selector: str = "base"
     critic_backend: str = "compact"
     critic_path: str = ""
     options: dict[str, Any] = field(default_factory=dict)  # StepOptions fields
@@ -42,6 +44,12 @@ class RunSpec:
     record_dir: str = ""  # "" = do not record
     kind: str = "rollout"
     torch_threads: int = 1
+    # selector "remote": the orchestrator's address and token, whether sessions steer, and the client's
+    # per-step deadline (the server's own step deadline is the session's deadline_s).
+    address: str = ""
+    token: str = ""
+    steering: bool = True
+    step_timeout_s: float = 60.0
 
 
 @dataclass(frozen=True)
@@ -60,12 +68,24 @@ class EpisodeResult:
     cand_successes: list[int] = field(default_factory=list)
     chosen_success: list[bool] = field(default_factory=list)
     chosen_rank: list[int] = field(default_factory=list)  # rank of the chosen by oracle order (0 = best)
+    # selector "remote": per re-plan round trip as the robot saw it, the server's total and the time
+    # inside the models; fallback reason counts.
+    step_ms: list[float] = field(default_factory=list)
+    server_ms: list[float] = field(default_factory=list)
+    model_ms: list[float] = field(default_factory=list)
+    fallback_reasons: dict[str, int] = field(default_factory=dict)
 
 
 _W: dict[str, Any] = {}  # per worker process: built once by _init
 
 
 def _init(spec: RunSpec) -> None:
+    _W.clear()
+    _W["spec"] = spec
+    _W["envs"] = {}
+    if spec.selector == "remote":
+        _init_remote(spec)
+        return
     os.environ.setdefault("OMP_NUM_THREADS", str(spec.torch_threads))
     import torch
 
@@ -73,11 +93,8 @@ def _init(spec: RunSpec) -> None:
     from services.policy.factory import make_policy
 
     torch.set_num_threads(spec.torch_threads)
-    _W.clear()
-    _W["spec"] = spec
     _W["policy"] = make_policy("diffusion", spec.policy_path)
     _W["options"] = StepOptions(**spec.options)
-    _W["envs"] = {}
     if spec.selector in ("oracle", "critic"):
         from services.worldmodel.sim import SimWorldModel
 
@@ -86,6 +103,20 @@ def _init(spec: RunSpec) -> None:
         from services.critic.factory import make_critic
 
         _W["critic"] = make_critic(spec.critic_backend, spec.critic_path)
+    _init_writer(spec)
+
+
+def _init_remote(spec: RunSpec) -> None:
+    """A thin robot: no policy or models in this process, only the simulator and a gRPC client."""
+    from services.orchestrator.client import RobotClient
+    from services.sim.rollout import EXECUTE_STEPS
+
+    _W["client"] = RobotClient(spec.address, token=spec.token or None, client_name="robocritic-sim-robot")
+    _W["execute_steps"] = int(spec.options.get("execute_steps", EXECUTE_STEPS))
+    _init_writer(spec)
+
+
+def _init_writer(spec: RunSpec) -> None:
     if spec.record_dir:
         from services.sim.dataset import EpisodeWriter
 
@@ -104,6 +135,18 @@ def _env(task: str, ic: int):
     return envs[task]
 
 
+def _branch_env(task: str, ic: int):
+    from services.sim.env import SimEnv
+
+    envs = _W.setdefault("branch_envs", {})
+    spec: RunSpec = _W["spec"]
+    if task not in envs:
+        envs[task] = SimEnv(task, ic, camera=spec.camera, size=spec.size)
+    else:
+        envs[task].set_initial_condition(ic)
+    return envs[task]
+
+
 def _selector(job: Job):
     from services.sim.selectors import BaseSelector, OracleSelector, SteeredSelector
 
@@ -112,6 +155,16 @@ def _selector(job: Job):
         return BaseSelector(_W["policy"], seed=job.seed, ic=job.ic)
     if spec.selector == "oracle":
         return OracleSelector(_W["policy"], _W["wm"], _W["options"], seed=job.seed, ic=job.ic)
+    if spec.selector == "branch":
+        from services.sim.branches import BranchSelector
+
+        return BranchSelector(_W["policy"], _branch_env(job.task, job.ic), _W["options"], seed=job.seed, ic=job.ic)
+    if spec.selector == "remote":
+        from services.sim.remote import RemoteSelector
+
+        opts = {k: v for k, v in spec.options.items() if k in ("num_samples", "num_candidates", "deadline_s")}
+        return RemoteSelector(_W["client"], job.task, steering=spec.steering, seed=job.seed,
+                              step_timeout_s=spec.step_timeout_s, options=opts)
     if spec.selector == "critic":
         return SteeredSelector(_W["policy"], _W["wm"], _W["critic"], _W["options"], seed=job.seed, ic=job.ic)
     raise ValueError(f"unknown selector {spec.selector!r}")
@@ -122,18 +175,26 @@ def _run(job: Job) -> EpisodeResult:
 
     spec: RunSpec = _W["spec"]
     choose = _selector(job)
+    execute = _W["execute_steps"] if "execute_steps" in _W else _W["options"].execute_steps
     try:
         ep = run_episode(
-            _env(job.task, job.ic), choose, execute_steps=_W["options"].execute_steps,
+            _env(job.task, job.ic), choose, execute_steps=execute,
             max_steps=spec.max_steps.get(job.task, spec.default_max_steps), frame_stride=spec.frame_stride,
             seed=job.seed, kind=spec.kind, meta={"selector": spec.selector},
         )
+        if hasattr(choose, "finish"):
+            choose.finish(bool(ep.success))
     finally:
         if hasattr(choose, "close"):
             choose.close()
     if "writer" in _W:
-        _W["writer"].append(ep)
-    return _summarise(job, spec.selector, ep)
+        # A branch run records the candidates it rolled out, not the base trajectory they branched from.
+        for e in getattr(choose, "branches", None) or [ep]:
+            _W["writer"].append(e)
+    res = _summarise(job, spec.selector, ep)
+    if hasattr(choose, "fallback_reasons"):
+        res = replace(res, fallback_reasons=dict(choose.fallback_reasons))
+    return res
 
 
 def _summarise(job: Job, selector: str, ep: Any) -> EpisodeResult:
@@ -153,6 +214,7 @@ def _summarise(job: Job, selector: str, ep: Any) -> EpisodeResult:
         length=int(ep.length), first_success=ep.first_success_step, replans=int(len(x["replan_steps"])),
         fallbacks=int(np.sum(x["fallback"])) if "fallback" in x else 0,
         cand_successes=cand_succ, chosen_success=chosen_succ, chosen_rank=ranks,
+        **{k: [float(v) for v in x[k]] for k in ("step_ms", "server_ms", "model_ms") if k in x},
     )
 
 
@@ -193,8 +255,10 @@ def _indexed_run(item: tuple[int, Job]) -> tuple[int, EpisodeResult]:
 
 
 def _close_worker() -> None:
-    for env in _W.get("envs", {}).values():
+    for env in [*_W.get("envs", {}).values(), *_W.get("branch_envs", {}).values()]:
         env.close()
+    if "client" in _W:
+        _W["client"].close()
     if "wm" in _W:
         _W["wm"].close()
     _W.clear()

@@ -1,8 +1,10 @@
 """CI smoke configuration of every data/training command, end to end on real Meta-World and a real (tiny,
-briefly trained) Diffusion Policy: demos -> policy train -> collect -> policy eval."""
+briefly trained) Diffusion Policy: demos -> policy train -> collect (rollouts and branches) -> policy eval
+-> eval steering."""
 
 import json
 
+import numpy as np
 import pytest
 
 from services.cli import main
@@ -60,6 +62,48 @@ def test_policy_eval_writes_the_baseline_report(workdir, policy_dir):
     assert row["episodes"] == 1 and 0.0 <= row["base_success"] <= 1.0 and 0.0 <= row["oracle_success"] <= 1.0
     assert set(res["mean"]) >= {"base_success", "oracle_success"} and res["command"].startswith("robocritic")
     assert (out / "policy_baseline.png").stat().st_size > 1000
+
+
+def test_collect_branch_records_labelled_candidates(workdir, policy_dir):
+    out = workdir / "branches"
+    rc = main(["--set", f"policy.path={policy_dir}", "--set", "steering.num_samples=6", "--set",
+               "steering.num_candidates=3", "collect", "--branch", "--out", str(out), "--tasks", TASK,
+               "--ics", "50", "51", "--seeds", "1", "--workers", "0"])
+    assert rc == 0
+    store = EpisodeStore(out)
+    metas = list(store)
+    assert len(metas) % 3 == 0 and len(metas) >= 3 and all(m.kind == "branch" for m in metas)
+    groups = {}
+    for m in metas:
+        groups.setdefault(m.meta["group"], []).append(m.meta["candidate"])
+    assert all(sorted(v) == [0, 1, 2] for v in groups.values())  # K candidates per re-plan
+    ep = store.load(0)
+    assert ep.length == 32 and ep.frames.shape == (2, 128, 128, 3) and list(ep.frame_steps) == [0, 32]
+    assert 0.0 <= ep.meta["progress"] <= 1.0
+    # The three candidates of a re-plan start from one snapshot but end apart.
+    first = [store.load(i) for i, m in enumerate(metas) if m.meta["group"] == metas[0].meta["group"]]
+    assert all(np.array_equal(e.states[0], first[0].states[0]) for e in first)
+    assert not np.array_equal(first[0].frames[1], first[1].frames[1])
+
+
+def test_eval_steering_writes_its_report(workdir, policy_dir):
+    from services.common.settings import load_settings
+
+    out = workdir / "steering"
+    critic = load_settings(environ={}).critic.path  # the committed compact critic
+    rc = main(["--set", f"policy.path={policy_dir}", "--set", "steering.num_samples=6", "--set",
+               "steering.num_candidates=3", "eval", "steering", "--tasks", TASK, "--ics", "100", "101",
+               "--seeds", "1", "--workers", "0", "--critic", f"full={critic}", "--out", str(out)])
+    assert rc == 0
+    res = json.loads((out / "steering_eval.json").read_text())
+    row = res["tasks"][TASK]
+    assert set(row) >= {"base", "oracle", "full", "episodes"} and row["episodes"] == 1
+    assert set(res["mean"]) == {"base", "oracle", "full"}
+    d = res["diagnostics"]["full"]
+    assert d["replans"] >= 1 and d["chance"] == pytest.approx(1 / 3)
+    assert res["diagnostics"]["oracle"]["top1_agreement_with_oracle"] == 1.0  # the oracle agrees with itself
+    assert (out / "steering_eval.png").stat().st_size > 1000
+    assert main(["eval", "steering", "--critic", "nonsense"]) == 2
 
 
 def test_commands_fail_clearly_without_a_policy(tmp_path, capsys):

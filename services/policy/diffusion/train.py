@@ -21,7 +21,7 @@ import torch
 from diffusers.optimization import get_cosine_schedule_with_warmup
 from tqdm.auto import tqdm
 
-from services.policy.diffusion.checkpoint import save_checkpoint
+from services.policy.diffusion.checkpoint import read_config, save_checkpoint
 from services.policy.diffusion.config import PolicyConfig, SchedulerConfig, UnetConfig
 from services.policy.diffusion.data import EpisodeLike, WindowDataset, fit_normalizer
 from services.policy.diffusion.ema import EMA
@@ -79,15 +79,31 @@ def train_policy(
     out_dir: str | Path = "checkpoints/diffusion",
     progress: bool = True,
     val_episodes: Iterable[EpisodeLike] | None = None,
+    init_from: str | Path | None = None,
 ) -> DiffusionPolicy:
     """Train on ``episodes`` (objects with ``task``, ``states [T+1,S]``, ``actions [T,D]``) and return
-    the EMA policy, also saved to ``out_dir``. Same data + config + seed gives the same weights."""
+    the EMA policy, also saved to ``out_dir``. Same data + config + seed gives the same weights.
+
+    ``init_from`` continues from a saved checkpoint (its weights, normaliser and task vocabulary; the
+    network shape must match ``config``) with a fresh optimiser and schedule: training longer without
+    redoing the steps already paid for."""
     cfg = config or TrainConfig()
     episodes = list(episodes)  # iterated once per epoch and once for the normaliser
     if not episodes:
         raise ValueError("train_policy needs at least one episode")
     tasks = tuple(cfg.tasks) if cfg.tasks is not None else tuple(sorted({e.task for e in episodes}))
     normalizer = fit_normalizer(episodes)
+    init = None
+    if init_from is not None:
+        from services.policy.diffusion.checkpoint import load_checkpoint
+
+        init = load_checkpoint(init_from)
+        if cfg.unet != init.config.unet or cfg.horizon != init.config.horizon or \
+                cfg.n_obs_steps != init.config.n_obs_steps:
+            raise ValueError(f"{init_from}: network shape differs from the training config")
+        if not set(tasks) <= set(init.tasks):
+            raise ValueError(f"{init_from}: tasks {sorted(set(tasks) - set(init.tasks))} unknown to the checkpoint")
+        tasks, normalizer = init.tasks, init.normalizer
     pcfg = _policy_config(cfg, tasks, normalizer.state.dim, normalizer.action.dim)
     data = WindowDataset(episodes, tasks, normalizer, cfg.horizon, cfg.n_obs_steps)
     val = None
@@ -99,6 +115,8 @@ def train_policy(
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(cfg.seed)
         policy = DiffusionPolicy(pcfg, normalizer=normalizer, device=device)
+    if init is not None:
+        policy.net.load_state_dict(init.net.state_dict(), strict=True)
     net = policy.net
     net.train()
     ema = EMA(net, power=cfg.ema_power, max_decay=cfg.ema_max_decay) if cfg.use_ema else None
@@ -158,6 +176,10 @@ def train_policy(
     policy.net = (ema.model if ema is not None else net).eval()
     extra = {"train_config": cfg.to_dict(), "steps": step, "num_windows": len(data),
              "num_episodes": data.num_episodes, "ema": ema is not None}
+    if init is not None:
+        prior = read_config(init_from)[2]
+        extra["init_from"] = str(init_from)
+        extra["total_steps"] = int(prior.get("total_steps", prior.get("steps", 0))) + step
     save_checkpoint(policy, out, extra=extra)
     return policy
 

@@ -186,3 +186,20 @@ def test_pair_modules_do_not_import_torch():
             "print(json.dumps(sorted(sys.modules)))\n")
     loaded = json.loads(subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout)
     assert [m for m in loaded if m.split(".")[0] in ("torch", "torchvision", "matplotlib")] == []
+
+
+def test_branch_episodes_in_a_rollout_store_feed_only_the_branch_rule(tmp_path):
+    eps = [make_episode("bar-a", ic, s, 12, s < 2, task_index=0) for ic in range(10) for s in range(3)]
+    # Two candidates per IC from one snapshot (a success and a failure), as `collect --branch` writes them.
+    eps += [make_episode("bar-a", ic, 0, 2, ok, kind="branch", meta={"group": f"g{ic}", "progress": 0.5})
+            for ic in range(10) for ok in (True, False)]
+    store = write_store(tmp_path / "mixed", eps)
+    branch_eps = {i for i, m in enumerate(store) if m.kind == "branch"}
+    plain = build_critic_data(store, PairConfig(seed=0))
+    for pairs in plain.sets.values():
+        assert not branch_eps & set(np.concatenate([pairs.ep_a, pairs.ep_b]).tolist())
+    with_branch = build_critic_data(store, PairConfig(seed=0, use_branch=True))
+    tr = with_branch.sets["train"]
+    used = set(np.concatenate([tr.ep_a[tr.kind == BRANCH], tr.ep_b[tr.kind == BRANCH]]).tolist())
+    assert used and used <= branch_eps
+    assert not branch_eps & set(np.concatenate([tr.ep_a[tr.kind != BRANCH], tr.ep_b[tr.kind != BRANCH]]).tolist())

@@ -133,3 +133,24 @@ def test_full_horizon_three_tasks_with_bimodal(tmp_path):
     means = x.mean(axis=(1, 2))
     assert np.mean(np.abs(np.abs(means) - 0.5) < 0.1) > 0.9
     assert 0.2 < np.mean(means > 0) < 0.8
+
+
+def test_training_continues_from_a_checkpoint(tmp_path):
+    from services.policy.diffusion.checkpoint import read_config
+
+    eps = make_synthetic_episodes(2, seed=0, tasks=("const", "sine"), state_dim=4, length=24)
+    cfg = TrainConfig(unet=TINY, horizon=16, max_steps=4, batch_size=16, lr=1e-3)
+    first = train_policy(eps, cfg, tmp_path / "a", progress=False)
+    # lr 0: the optimiser moves nothing and the EMA's first update copies the weights, so the continued
+    # checkpoint is exactly the one it started from.
+    frozen = train_policy(eps, TrainConfig(**{**cfg.__dict__, "lr": 0.0}), tmp_path / "b", progress=False,
+                          init_from=tmp_path / "a")
+    sd0, sd1 = first.net.state_dict(), frozen.net.state_dict()
+    assert all(torch.equal(sd0[k], sd1[k]) for k in sd0)
+    assert frozen.normalizer.to_dict() == first.normalizer.to_dict() and frozen.tasks == first.tasks
+    assert read_config(tmp_path / "b")[2]["total_steps"] == 8
+    moved = train_policy(eps, cfg, tmp_path / "c", progress=False, init_from=tmp_path / "a")
+    assert not all(torch.equal(sd0[k], moved.net.state_dict()[k]) for k in sd0)
+    with pytest.raises(ValueError, match="network shape"):
+        train_policy(eps, TrainConfig(**{**cfg.__dict__, "unet": LEARN}), tmp_path / "d", progress=False,
+                     init_from=tmp_path / "a")
