@@ -50,7 +50,6 @@ def run(args: argparse.Namespace, settings: Any) -> int:
         torch.set_num_threads(args.torch_threads)
     from services.stack import Stack, run_stack
 
-    stack = Stack(settings, args.mode)
     try:
         if args.mode == "ray":
             os.environ.setdefault("RAY_AUTH_MODE", "disabled")
@@ -58,6 +57,7 @@ def run(args: argparse.Namespace, settings: Any) -> int:
 
             stack = Stack(settings, "ray", steerer=ray_steerer(settings, num_cpus=args.ray_cpus))
         else:
+            stack = Stack(settings, "embedded")
             stack.load()
     except (OSError, ValueError) as exc:
         print(f"robocritic serve: cannot load the models: {exc}", file=sys.stderr)

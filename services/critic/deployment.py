@@ -17,6 +17,7 @@ Model work runs on one dedicated thread created in ``__init__``.
 from __future__ import annotations
 
 import asyncio
+import time
 from collections import Counter, deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -84,6 +85,7 @@ class CriticDeployment:
         self._batch.set_batch_wait_timeout_s(settings.batch_wait_timeout_s)
         self._batch_sizes: Counter[int] = Counter()
         self._recent_batches: deque[int] = deque(maxlen=256)
+        self._recent_ms: deque[float] = deque(maxlen=256)  # backend compute per group, inside this replica
         self._recent_requests: deque[dict[str, int]] = deque(maxlen=256)
         self._requests = self._pairs = self._encodings = 0
         self._m_batch = metrics.Histogram(
@@ -146,10 +148,12 @@ class CriticDeployment:
         loop = asyncio.get_running_loop()
         for (task, _), idx in groups.items():
             try:
+                t0 = time.perf_counter()
                 probs, delta = await loop.run_in_executor(
                     self._thread, self._run_group, task, [frames[i] for i in idx],
                     [a_idx[i] for i in idx], [b_idx[i] for i in idx],
                 )
+                self._recent_ms.append((time.perf_counter() - t0) * 1e3)
             except Exception as exc:  # one failing group must not fail the other sessions' requests
                 for i in idx:
                     out[i] = _Failed(exc)
@@ -210,6 +214,7 @@ class CriticDeployment:
             "max_batch_size_seen": max(self._batch_sizes, default=0),
             "vision_encodings": self._encodings,
             "recent_requests": list(self._recent_requests),
+            "recent_compare_ms": list(self._recent_ms),
             "indexed": self._indexed,
         }
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import inspect
+import time
 from collections import Counter, deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -55,6 +56,7 @@ class PolicyDeployment:
         self._sample_batch.set_batch_wait_timeout_s(settings.batch_wait_timeout_s)
         self._batch_sizes: Counter[int] = Counter()
         self._recent: deque[int] = deque(maxlen=256)
+        self._recent_ms: deque[float] = deque(maxlen=256)  # backend compute per batch, inside this replica
         self._requests = 0
         self._m_batch = metrics.Histogram(
             "robocritic_policy_batch_size", "requests per batched policy call",
@@ -82,7 +84,9 @@ class PolicyDeployment:
         out: list[Any] = [None] * len(observations)
         for n, idx in groups.items():
             try:
+                t0 = time.perf_counter()
                 chunks = await self._sample_group([observations[i] for i in idx], n)
+                self._recent_ms.append((time.perf_counter() - t0) * 1e3)
                 for i, c in zip(idx, chunks, strict=True):
                     out[i] = c
             except Exception as exc:  # one failing group must not fail the other sessions' requests
@@ -119,6 +123,7 @@ class PolicyDeployment:
             "batch_sizes": dict(self._batch_sizes),
             "recent_batch_sizes": list(self._recent),
             "max_batch_size_seen": max(self._batch_sizes, default=0),
+            "recent_sample_ms": list(self._recent_ms),
         }
 
     def __del__(self) -> None:
