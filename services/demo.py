@@ -5,7 +5,8 @@ Diffusion Policy, the simulator world model and the compact critic, plus the RES
 simulated Meta-World robots as thin gRPC clients (``services/sim/remote.py``: no models in the robot
 processes) on initial conditions the policy never saw: every episode once with steering off (the base
 policy) and once with steering on, same initial conditions and seeds, one stack. It prints a table
-(success per task, mean, delta, fallbacks, step latency) and writes ``demo.json`` + plots into ``--out``.
+(success per task, mean, delta, fallbacks, step latency) and writes ``demo.json`` + plots into ``--out``;
+the server records every episode under ``--out``/recordings (unless ``orchestrator.record_dir`` is set).
 """
 
 from __future__ import annotations
@@ -215,6 +216,9 @@ def run(args: argparse.Namespace, settings: Any) -> int:
 
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
+    if not settings.orchestrator.record_dir:  # every demo episode is recorded (viewer, critic training)
+        orch = settings.orchestrator.model_copy(update={"record_dir": str((out_dir / "recordings").resolve())})
+        settings = settings.model_copy(update={"orchestrator": orch})
     t0 = time.monotonic()
     server = ServerProcess(settings, args.mode, out_dir / "server.log")
     try:

@@ -227,32 +227,76 @@ def plot_intervals(results: Mapping[str, Mapping[str, Any]], path: str | Path, f
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--episodes", required=True)
-    ap.add_argument("--critic", required=True, help="checkpoint dir (pair config and split are read from it)")
+    ap.add_argument("--critic", action="append", required=True, metavar="[NAME=]CKPT",
+                    help="compact critic checkpoint; repeatable (e.g. full=DIR success_only=DIR). Every critic is "
+                         "scored on the pair sets of the FIRST one's pair config and split (read from its folder)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--max-pairs", type=int, default=None)
+    ap.add_argument("--summary", default=None,
+                    help="also write {NAME: {overall, ss, sf, fine, coarse, ood, unseen_tasks}, per_task, command} "
+                         "here (e.g. bench/results/critic_eval.json) and its interval plot beside it")
+
+
+def _named(items: Sequence[str]) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for i, item in enumerate(items):
+        name, sep, path = item.partition("=")
+        if not sep:
+            name, path = ("full" if i == 0 else f"critic{i + 1}"), item
+        if not name or not path or name in out:
+            raise ValueError(f"--critic: expected [NAME=]CKPT with distinct names, got {item!r}")
+        out[name] = path
+    return out
 
 
 def run(args: argparse.Namespace, settings: Any = None) -> int:
+    import shlex
+    import sys
+
     from services.critic.compact import CompactCritic
     from services.critic.compact_train import SPLIT_FILE
     from services.critic.splits import ICSplit, PairConfig, build_critic_data
     from services.sim.dataset import EpisodeStore
 
-    store, critic = EpisodeStore(args.episodes), CompactCritic.load(args.critic)
-    pcfg = PairConfig.from_dict(critic.extra.get("pair_config", {"tasks": list(critic.tasks)}))
-    split_file = Path(args.critic) / SPLIT_FILE
+    try:
+        named = _named(args.critic)
+    except ValueError as exc:
+        print(f"critic eval: {exc}", file=sys.stderr)
+        return 2
+    for name, path in named.items():
+        if not (Path(path) / "config.json").is_file():
+            print(f"critic eval: --critic {name}: no checkpoint at {path}", file=sys.stderr)
+            return 2
+    store = EpisodeStore(args.episodes)
+    critics = {name: CompactCritic.load(path) for name, path in named.items()}
+    first_name, first = next(iter(critics.items()))
+    pcfg = PairConfig.from_dict(first.extra.get("pair_config", {"tasks": list(first.tasks)}))
+    split_file = Path(named[first_name]) / SPLIT_FILE
     split = ICSplit.from_json(split_file.read_text()) if split_file.exists() else None
     data = build_critic_data(store, pcfg, split)
     train_eps = sorted(set(data.sets["train"].ep_a.tolist()) | set(data.sets["train"].ep_b.tolist()))
-    rows = {"compact": critic,
-            "pixel-from-start (zero-shot)": PixelProgressBaseline.fit(store, train_eps),
-            "untrained compact": CompactCritic.from_config(critic.config, seed=12345)}
+    rows: dict[str, Any] = {**critics,
+                            "pixel-from-start (zero-shot)": PixelProgressBaseline.fit(store, train_eps),
+                            "untrained compact": CompactCritic.from_config(first.config, seed=12345)}
     results = {n: evaluate(c, store, data, max_pairs=args.max_pairs, name=n) for n, c in rows.items()}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     (out / "table.md").write_text(format_table(results) + "\n")
     plot_intervals(results, out / "intervals.png")
+    if args.summary:
+        summary: dict[str, Any] = {n: {k: results[n][k] for k in KEYS} for n in rows}
+        summary["per_task"] = {n: results[n]["per_task"] for n in critics}
+        summary["per_interval"] = {n: results[n]["per_interval"] for n in critics}
+        summary["sf_by_time"] = {n: results[n]["sf_by_time"] for n in critics}
+        summary["counts"] = data.counts
+        summary["eval_sets"] = {k: len(v) for k, v in data.sets.items()}
+        summary["critics"] = named
+        summary["command"] = "robocritic " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+        path = Path(args.summary)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(summary, indent=1) + "\n")
+        plot_intervals(results, path.with_name(path.stem + "_intervals.png"))
     print(format_table(results))
     return 0
 

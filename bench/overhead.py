@@ -1,0 +1,188 @@
+"""The orchestrator's own overhead per step: the latency a robot sees minus the time spent inside the models.
+
+    python bench/overhead.py                 # in process, then through Ray Serve (K=5, N=100)
+    python bench/overhead.py --no-serve      # in process only
+
+* **in process** (``robocritic serve --mode embedded``): a robot client steps the gRPC orchestrator on
+  loopback; the models (trained policy, simulator world model, compact critic) run inside it. Model time
+  = the steering core's policy + world-model + critic stage times; everything else (observation decode,
+  FPS, tournament, session store, thread hand-offs, reply encode, gRPC) is overhead.
+* **through Serve** (``--mode ray``): the same client and orchestrator, the models in Serve replicas.
+  Model time = the compute each replica measured for that step (``stats()``: ``recent_sample_ms``,
+  ``recent_predict_ms``, ``recent_compare_ms``); handle routing, object-store transfers and queueing in
+  Serve count as overhead.
+
+The same observation (push-v3, a held-out initial condition, after 16 steps) is planned every step.
+Writes ``bench/results/overhead.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import shlex
+import socket
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("RAY_AUTH_MODE", "disabled")
+
+TASK, IC = "push-v3", 100
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def observation():
+    from services.sim.env import SimEnv
+    from services.sim.rollout import EpisodeRecorder, build_observation
+
+    env = SimEnv(TASK, IC)
+    rec = EpisodeRecorder(env)
+    rec.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(16):
+        rec.step(rng.uniform(-0.3, 0.3, 4))
+    obs = build_observation(rec, seq=0)
+    env.close()
+    return obs
+
+
+class LoopThread:
+    def __init__(self) -> None:
+        self.loop = asyncio.new_event_loop()
+        self.thread = threading.Thread(target=self.loop.run_forever, daemon=True)
+        self.thread.start()
+
+    def run(self, coro: Any, timeout: float = 300.0) -> Any:
+        return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout)
+
+    def close(self) -> None:
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join(10)
+
+
+def _pcts(x: list[float]) -> dict[str, float]:
+    a = np.asarray(x, dtype=np.float64)
+    return {"p50": round(float(np.percentile(a, 50)), 2), "p95": round(float(np.percentile(a, 95)), 2),
+            "mean": round(float(a.mean()), 2)}
+
+
+def measure(stack: Any, obs: Any, steps: int, warmup: int, model_ms: Any) -> dict[str, Any]:
+    """Steps through the orchestrator; ``model_ms(chunk)`` says how much of a step was model compute."""
+    from services.orchestrator.client import RobotClient
+
+    lt = LoopThread()
+    try:
+        lt.run(stack.start())
+        client = RobotClient(f"127.0.0.1:{stack.grpc_port}")
+        client.open_session(task=TASK)
+        wall, inside, server = [], [], []
+        for i in range(warmup + steps):
+            t0 = time.perf_counter()
+            chunk = client.step(obs, timeout=60.0)
+            w = (time.perf_counter() - t0) * 1e3
+            if chunk.fallback:
+                raise RuntimeError(f"step fell back ({chunk.fallback_reason}): {chunk.fallback_detail}")
+            m = model_ms(chunk)
+            if i >= warmup:
+                wall.append(w)
+                inside.append(m)
+                server.append(chunk.timings_ms["total"])
+            print(f"  step {i:3d}: {w:7.1f} ms at the robot, {m:7.1f} ms in the models", file=sys.stderr)
+        client.end_session("unknown")
+        client.close()
+    finally:
+        lt.run(stack.stop(2.0))
+        lt.close()
+    over = [w - m for w, m in zip(wall, inside, strict=True)]
+    return {"overhead_ms": _pcts(over), "step_ms": _pcts(wall), "model_ms": _pcts(inside),
+            "server_total_ms": _pcts(server), "steps": steps}
+
+
+def in_process(settings: Any, obs: Any, steps: int, warmup: int) -> dict[str, Any]:
+    from services.stack import Stack
+
+    def model_ms(chunk: Any) -> float:
+        t = chunk.timings_ms
+        return t["policy"] + t["world_model"] + t["critic"]
+
+    return measure(Stack(settings, "embedded", rest=False), obs, steps, warmup, model_ms)
+
+
+def through_serve(settings: Any, obs: Any, steps: int, warmup: int) -> dict[str, Any]:
+    import ray
+    from ray import serve
+
+    from services.orchestrator.handles import app_handles
+    from services.stack import Stack, ray_steerer
+
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        steerer = ray_steerer(settings)
+        policy, wm, critic = app_handles()
+        lt = LoopThread()
+
+        def model_ms(chunk: Any) -> float:
+            async def last() -> float:
+                p, w, c = await asyncio.gather(policy.handle.stats.remote(), wm.handle.stats.remote(),
+                                               critic.handle.stats.remote())
+                return p["recent_sample_ms"][-1] + w["recent_predict_ms"][-1] + c["recent_compare_ms"][-1]
+
+            return lt.run(last())
+
+        try:
+            return measure(Stack(settings, "ray", steerer=steerer, rest=False), obs, steps, warmup, model_ms)
+        finally:
+            lt.close()
+    finally:
+        serve.shutdown()
+        ray.shutdown()
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=30)
+    ap.add_argument("--warmup", type=int, default=3)
+    ap.add_argument("--no-serve", action="store_true")
+    ap.add_argument("--out", default=str(REPO / "bench/results/overhead.json"))
+    args = ap.parse_args()
+    from services.common.settings import load_settings
+
+    settings = load_settings(overrides={"orchestrator": {"grpc_port": 0}, "http": {"port": _free_port()}})
+    obs = observation()
+    st = settings.steering
+    result: dict[str, Any] = {"num_samples": st.num_samples, "num_candidates": st.num_candidates,
+                              "task": TASK, "ic": IC, "targets_ms": {"in_process_p50": 10, "serve_p50": 30}}
+    print("in process:", file=sys.stderr)
+    result["in_process"] = in_process(settings, obs, args.steps, args.warmup)
+    if not args.no_serve:
+        print("through Serve:", file=sys.stderr)
+        result["serve"] = through_serve(settings, obs, args.steps, args.warmup)
+    result["command"] = "python " + " ".join(shlex.quote(a) for a in ["bench/overhead.py", *sys.argv[1:]])
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
+    for name in ("in_process", "serve"):
+        if name in result:
+            r = result[name]
+            print(f"{name:10s}: overhead p50 {r['overhead_ms']['p50']} ms, p95 {r['overhead_ms']['p95']} ms "
+                  f"(step p50 {r['step_ms']['p50']} ms, models p50 {r['model_ms']['p50']} ms)")
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,47 @@
+"""``robocritic critic pairs | train | eval`` end to end on a tiny synthetic store (CI smoke size):
+counts table, a few training steps (success-only too), and one eval scoring two critics on the same pair
+sets with the issue-shaped summary."""
+
+import json
+
+import pytest
+
+from services.cli import main
+
+from .synthetic import bar_store
+
+KEYS = {"overall", "ss", "sf", "fine", "coarse", "ood", "unseen_tasks"}
+
+
+@pytest.fixture(scope="module")
+def store_dir(tmp_path_factory):
+    path = tmp_path_factory.mktemp("bars")
+    bar_store(path)
+    return path
+
+
+def test_pairs_train_and_eval_two_critics(store_dir, tmp_path, capsys):
+    assert main(["critic", "pairs", "--episodes", str(store_dir)]) == 0
+    assert "bar-a" in capsys.readouterr().out
+    full, so = tmp_path / "full", tmp_path / "so"
+    common = ["--episodes", str(store_dir), "--tasks", "bar-a", "--resolution", "32", "--max-steps", "4"]
+    assert main(["critic", "train", *common, "--out", str(full)]) == 0
+    assert main(["critic", "train", *common, "--out", str(so), "--success-only"]) == 0
+    assert json.loads((so / "config.json").read_text())["extra"]["pair_config"]["train_rules"] == ["ss"]
+    summary = tmp_path / "bench" / "critic_eval.json"
+    rc = main(["critic", "eval", "--episodes", str(store_dir), "--critic", f"full={full}",
+               "--critic", f"success_only={so}", "--out", str(tmp_path / "eval"), "--summary", str(summary)])
+    assert rc == 0
+    res = json.loads(summary.read_text())
+    assert KEYS <= set(res["full"]) and KEYS <= set(res["success_only"])
+    assert res["full"]["unseen_tasks"] is not None  # bar-b was never trained on
+    assert set(res["per_task"]) == {"full", "success_only"} and "bar-a" in res["per_task"]["full"]
+    assert res["command"].startswith("robocritic") and res["critics"] == {"full": str(full), "success_only": str(so)}
+    assert "pixel-from-start (zero-shot)" in res
+    assert summary.with_name("critic_eval_intervals.png").stat().st_size > 1000
+
+
+def test_eval_names_a_bad_critic_argument(store_dir, tmp_path, capsys):
+    assert main(["critic", "eval", "--episodes", str(store_dir), "--critic", f"x={tmp_path}",
+                 "--out", str(tmp_path)]) == 2
+    assert "--critic x: no checkpoint" in capsys.readouterr().err

@@ -1,0 +1,28 @@
+"""Selection diagnostics of ``robocritic eval steering`` (services/sim/steering_eval.py)."""
+
+import pytest
+
+from services.sim.runner import EpisodeResult
+from services.sim.steering_eval import diagnostics
+
+
+def _ep(cands, chosen, ranks):
+    return EpisodeResult(task="t", ic=100, seed=0, selector="critic", success=any(chosen), length=10,
+                         first_success=None, replans=len(cands), fallbacks=0, cand_successes=cands,
+                         chosen_success=chosen, chosen_rank=ranks)
+
+
+def test_diagnostics_count_only_the_informative_replans():
+    # Re-plans: exactly one success (picked), exactly one (missed), two of five (picked), none, all five.
+    eps = [_ep([1, 1], [True, False], [0, 3]), _ep([2, 0, 5], [True, False, True], [1, 2, 0])]
+    d = diagnostics(eps, k=5)
+    assert d["exactly_one_success_steps"] == 2 and d["picks_the_one_success"] == 0.5
+    assert d["mixed_steps"] == 3 and d["picks_a_success_when_mixed"] == pytest.approx(2 / 3)
+    assert d["top1_agreement_with_oracle"] == pytest.approx(2 / 5) and d["replans"] == 5
+    assert d["chance"] == 0.2
+
+
+def test_diagnostics_without_informative_replans_are_null():
+    d = diagnostics([_ep([0, 5], [False, True], [0, 0])], k=5)
+    assert d["picks_the_one_success"] is None and d["picks_a_success_when_mixed"] is None
+    assert d["top1_agreement_with_oracle"] == 1.0
