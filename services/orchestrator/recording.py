@@ -63,8 +63,15 @@ def step_arrays(obs: Any, reply: Any) -> dict[str, Any]:
     if r.candidates is not None:
         out["candidates"] = np.asarray(r.candidates, np.float32)
         out["candidate_indices"] = np.asarray(r.candidate_indices, np.int32)
-    if isinstance(r.frames, np.ndarray):  # opaque references (frames left on a remote replica) are skipped
+    if isinstance(r.frames, np.ndarray):
         out["pred_frames"] = np.asarray(r.frames, np.uint8)
+    elif callable(getattr(r.frames, "fetch", None)):
+        # Frames left on the world model's replica (Ray Serve): fetched here, on the recording thread,
+        # after the reply went out. A second trip for the frames, but never on the step's path.
+        try:
+            out["pred_frames"] = np.asarray(r.frames.fetch(), np.uint8)
+        except Exception as exc:  # an evicted or lost object: record the step without its frames
+            log.warning("recording: predicted frames of seq %d unavailable: %s", reply.seq, exc)
     if r.result is not None:
         out["votes"] = np.asarray(r.result.votes, np.float32)
         out["pairwise"] = np.asarray(r.result.pairwise, np.float32)

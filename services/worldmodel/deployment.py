@@ -49,8 +49,12 @@ class FrameSet:
     dtype: str = "uint8"
 
     async def resolve(self) -> np.ndarray:
-        """Fetch the frames into this process (e.g. to record them); the steering path never does."""
+        """Fetch the frames into this process; the steering path never does."""
         return await self.ref
+
+    def fetch(self, timeout_s: float = 30.0) -> np.ndarray:
+        """Blocking fetch, for the orchestrator's recording thread (off the step's path)."""
+        return np.asarray(ray.get(self.ref, timeout=timeout_s))
 
 
 def deployment_options(settings: WorldModelSettings) -> dict[str, Any]:

@@ -187,6 +187,7 @@ def test_worldmodel_frames_in_replica_are_real(app):
     assert isinstance(ref, FrameSet) and ref.shape == frames.shape
     assert isinstance(ref.ref, ray.ObjectRef)  # the orchestrator received a reference, not pixels
     assert np.array_equal(_run(ref.resolve()), frames)  # deterministic backend
+    assert np.array_equal(ref.fetch(), frames)  # the recording thread's blocking fetch
 
 
 def test_steer_step_through_handles(app):

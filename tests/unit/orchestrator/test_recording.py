@@ -109,3 +109,57 @@ def test_build_episode_keeps_the_last_record_per_seq(tmp_path):
     ep = build_episode(steps, {"session_id": "s"}, "unknown")
     assert ep.length == 8 and np.allclose(ep.actions[:4], 0.2) and ep.extras["candidates"].shape == (2, 0)
     assert build_episode([], {}, "success") is None
+
+
+class _Remote:
+    """Frames left on another process (like the Serve world model's FrameSet): fetchable, not an array."""
+
+    def __init__(self, frames, fail=False):
+        self.frames, self.fail, self.shape, self.dtype = frames, fail, frames.shape, "uint8"
+
+    def fetch(self):
+        if self.fail:
+            raise TimeoutError("object lost")
+        return self.frames
+
+
+class _RemoteWorldModel(EncodeWorldModel):
+    def __init__(self, fail=False):
+        self.fail = fail
+
+    def predict(self, obs, cands):
+        return _Remote(super().predict(obs, cands), self.fail)
+
+
+class _IndexedCritic(ValueCritic):
+    """Reads the frames where they live (as the Serve critic replica resolves the reference itself)."""
+
+    async def compare_set(self, task, frames, a, b):
+        f = frames.frames if isinstance(frames, _Remote) else frames
+        return await self.compare(task, f[a], f[b])
+
+
+def _remote_session(tmp_path, fail):
+    rec = SessionRecorder(tmp_path)
+    svc = SteeringService(Steerer(ScalarPolicy(), _RemoteWorldModel(fail), _IndexedCritic()),
+                          MemorySessionStore(60), settings(), rec)
+
+    async def main():
+        sid = (await svc.open_session({"task": "push-v3", "num_samples": 8, "num_candidates": 3, "deadline_s": 10.0},
+                                      "bot")).session_id
+        for seq in range(2):
+            assert not (await svc.step(sid, observation(seq))).result.fallback
+        await svc.end_session(sid, "success")
+
+    asyncio.run(main())
+    assert rec.drain(10)
+    return EpisodeStore(tmp_path / "episodes").load(0).extras
+
+
+def test_frames_left_on_a_remote_replica_are_fetched_for_the_record(tmp_path):
+    x = _remote_session(tmp_path, fail=False)
+    assert x["pred_frames_valid"].all() and x["pred_frames"].shape == (2, 3, 4, 4, 3)
+    cands = x["candidates"]  # EncodeWorldModel: a frame's pixels encode its chunk's first action
+    np.testing.assert_array_equal(x["pred_frames"][..., 0, 0, 0], ((cands[:, :, 0, 0] + 1) * 127.5).astype(np.uint8))
+    lost = _remote_session(tmp_path / "lost", fail=True)
+    assert not lost["pred_frames_valid"].any() and lost["votes"].shape == (2, 3)  # the step is kept
