@@ -16,8 +16,9 @@ from typing import Any
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--mode", choices=("embedded", "ray"), default="embedded",
-                   help="embedded: models in this process (default); ray: a local Ray Serve application")
+    p.add_argument("--mode", choices=("embedded", "ray"), default="ray",
+                   help="ray (default): a local Ray Serve application for the models; embedded: the models "
+                        "in this process, no Ray (what the demo uses on small machines)")
     p.add_argument("--grpc-port", type=int, default=None, help="orchestrator port (settings orchestrator.grpc_port)")
     p.add_argument("--http-port", type=int, default=None, help="REST port (settings http.port)")
     p.add_argument("--ray-cpus", type=int, default=None, help="CPUs for the local Ray cluster (ray mode)")

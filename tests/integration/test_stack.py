@@ -115,7 +115,8 @@ def test_serve_command_stops_cleanly_on_sigterm(tmp_path):
     cfg = tmp_path / "s.yaml"
     cfg.write_text(json.dumps({"steering": {"num_samples": N, "num_candidates": K}}))
     proc = subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "--config", str(cfg), "serve", "--grpc-port", str(grpc_port),
+        [sys.executable, "-m", "services.cli", "--config", str(cfg), "serve", "--mode", "embedded", "--grpc-port",
+         str(grpc_port),
          "--http-port", str(http_port), "--log-level", "WARNING"],
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )
