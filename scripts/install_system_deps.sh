@@ -4,7 +4,7 @@
 # Installs only what is missing, so a warm machine pays nothing.
 set -euo pipefail
 need=()
-for pkg in redis-server libegl1 libgl1 libosmesa6 libglfw3; do
+for pkg in redis-server libegl1 libgl1 libosmesa6 libglfw3 chromium; do
   dpkg -s "$pkg" >/dev/null 2>&1 || need+=("$pkg")
 done
 if [ ${#need[@]} -gt 0 ]; then

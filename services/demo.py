@@ -39,6 +39,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", choices=("embedded", "ray"), default="embedded", help="how the stack serves the models")
     p.add_argument("--out", default="reports/demo", help="report folder (demo.json, plots, server log)")
     p.add_argument("--startup-timeout", type=float, default=300.0, help="seconds to wait for the stack")
+    p.add_argument("--viewer-episodes", type=int, default=20, help="recorded episodes exported to viewer.html")
 
 
 def _free_port() -> int:
@@ -254,4 +255,10 @@ def run(args: argparse.Namespace, settings: Any) -> int:
     plot(result, [x for r in steered for x in r.step_ms], out_dir)
     print_table(result)
     print(f"wrote {out_dir / 'demo.json'}, demo.png, demo_latency.png, episodes.jsonl", file=sys.stderr)
+    record_dir = Path(settings.orchestrator.record_dir)
+    if (record_dir / "episodes" / "index.jsonl").is_file():
+        from services.viewer.export import link_report
+
+        page = link_report(out_dir, record_dir, max_episodes=args.viewer_episodes)
+        print(f"viewer: {page} (static); live: robocritic view {record_dir}", file=sys.stderr)
     return 0

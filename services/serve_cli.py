@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import logging
 import os
 import sys
 from typing import Any
@@ -24,6 +23,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ray-cpus", type=int, default=None, help="CPUs for the local Ray cluster (ray mode)")
     p.add_argument("--torch-threads", type=int, default=None, help="torch intra-op threads (embedded mode)")
     p.add_argument("--log-level", default="INFO")
+    p.add_argument("--log-format", choices=("json", "text"), default="json",
+                   help="orchestrator log lines: JSON with session id and step seq (default), or text")
 
 
 def _with_ports(settings: Any, args: argparse.Namespace) -> Any:
@@ -36,8 +37,9 @@ def _with_ports(settings: Any, args: argparse.Namespace) -> Any:
 
 
 def run(args: argparse.Namespace, settings: Any) -> int:
-    logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from services.observability.logs import configure_logging
+
+    configure_logging(args.log_level, args.log_format)
     for port_name in ("grpc_port", "http_port"):
         v = getattr(args, port_name)
         if v is not None and not 0 <= v <= 65535:

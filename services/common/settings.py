@@ -95,6 +95,7 @@ class OrchestratorSettings(_Section):
     # Kept back from the caller's gRPC deadline to encode and send the reply.
     rpc_margin_s: float = Field(0.05, ge=0)
     drain_grace_s: float = Field(10.0, ge=0)
+    metrics_port: int = Field(0, ge=0, le=65535)  # Prometheus /metrics of the orchestrator process; 0 = off
 
 
 class HttpSettings(_Section):

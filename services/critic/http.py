@@ -1,7 +1,9 @@
 """The REST critic: a thin FastAPI router over :class:`services.critic.http_logic.CriticService`.
 
 ``POST /v1/critic/compare``, ``POST /v1/critic/rank``, ``GET /v1/critic/limits``, ``GET /healthz``
-(liveness), ``GET /readyz`` (the critic answers), OpenAPI at ``/openapi.json`` and ``/docs``.
+(liveness), ``GET /readyz`` (the critic answers), ``GET /metrics`` (Prometheus, open like the probes),
+``GET /viewer`` (the episode viewer, when ``orchestrator.record_dir`` is set), OpenAPI at ``/openapi.json``
+and ``/docs``.
 
 * Auth: when ``http.auth_token`` is set, ``/v1/*`` needs ``Authorization: Bearer <token>`` (401 otherwise,
   compared in constant time); health probes and the schema stay open.
@@ -20,11 +22,12 @@ import hmac
 import json
 from collections.abc import Awaitable, Callable
 from contextlib import asynccontextmanager
+from pathlib import Path
 from typing import Any
 
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -99,6 +102,14 @@ async def readyz(svc: CriticService = Depends(_service)) -> Any:
 
 
 router.include_router(v1)
+
+
+@router.get("/metrics", tags=["health"], response_class=Response, summary="Prometheus metrics (this process)")
+async def prometheus_metrics() -> Response:
+    from services.observability.metrics import render
+
+    body, content_type = render()
+    return Response(body, media_type=content_type)
 
 
 async def _validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:
@@ -186,6 +197,11 @@ def create_rest_app(
     app.state.critic_service = service
     app.state.auth_token = settings.http.auth_token
     app.include_router(router)
+    record_dir = getattr(getattr(settings, "orchestrator", None), "record_dir", "")
+    if record_dir:  # the episode viewer over the recordings (docs/observability.md); same auth as /v1
+        from services.viewer.routes import viewer_router
+
+        app.include_router(viewer_router(Path(record_dir) / "episodes", dependencies=[_authorize]))
     app.add_exception_handler(RequestValidationError, _validation_error)  # type: ignore[arg-type]
     app.add_middleware(BodyLimitMiddleware, max_bytes=settings.http.max_body_bytes)
     return app

@@ -24,6 +24,8 @@ import numpy as np
 
 from services.common import codec
 from services.common.pb.robocritic.v1 import observation_pb2, steering_pb2, steering_pb2_grpc
+from services.observability import logs as obs_logs
+from services.observability import metrics as obs_metrics
 from services.orchestrator.service import (
     DeadlineExceeded,
     InvalidArgument,
@@ -57,8 +59,10 @@ def status_for(exc: BaseException, method: str) -> tuple[grpc.StatusCode, str]:
     for cls, code in _CODES:
         if isinstance(exc, cls):
             log.debug("%s -> %s: %s", method, code.name, exc)
+            obs_metrics.rpc_error(method, code.name)
             return code, str(exc)[:1000]
     ref = uuid.uuid4().hex[:12]
+    obs_metrics.rpc_error(method, grpc.StatusCode.INTERNAL.name)
     log.error("%s failed (ref %s)", method, ref, exc_info=exc)
     return grpc.StatusCode.INTERNAL, f"internal error (ref {ref}); the details are in the server log"
 
@@ -175,6 +179,7 @@ class SteeringServicer(steering_pb2_grpc.SteeringServiceServicer):
 
     async def Step(self, request: Any, context: Any) -> Any:
         t = time.monotonic()
+        obs_logs.bind(request.session_id or None, request.seq)
         try:
             if not request.session_id:
                 raise InvalidArgument("observation.session_id", "is required by Step")
@@ -211,6 +216,8 @@ class SteeringServicer(steering_pb2_grpc.SteeringServiceServicer):
                     if item is None:
                         break
                     msg, t, dropped = item
+                    obs_metrics.observe_dropped(dropped)
+                    obs_logs.bind(session_id or msg.session_id or None, msg.seq)
                     if not session_id:
                         if not msg.session_id:
                             raise InvalidArgument("observation.session_id", "is required on a stream's first observation")
@@ -233,6 +240,7 @@ class SteeringServicer(steering_pb2_grpc.SteeringServiceServicer):
             await context.abort(*failure)
 
     async def EndSession(self, request: Any, context: Any) -> Any:
+        obs_logs.bind(request.session_id or None)
         try:
             outcome = _OUTCOMES.get(request.outcome)
             if outcome is None:

@@ -124,6 +124,7 @@ def build_episode(steps: list[dict[str, Any]], info: dict[str, Any], outcome: st
         "chosen_index": np.array([int(s["chosen_index"]) for s in steps], np.int32),
         "fallback": np.array([bool(s["fallback"]) for s in steps], np.bool_),
         "fallback_reason": np.array([str(s["fallback_reason"]) for s in steps]).astype("<U32"),
+        "fallback_detail": np.array([str(s["fallback_detail"]) for s in steps]).astype("<U300"),
         "candidates": _stack([s.get("candidates") for s in steps], np.nan, np.float32),
         "candidate_indices": _stack([s.get("candidate_indices") for s in steps], -1, np.int32),
         "pred_frames": _stack(pred, 0, np.uint8),

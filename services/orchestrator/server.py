@@ -28,6 +28,8 @@ from grpc_reflection.v1alpha import reflection
 
 from services.common.codec import CodecLimits
 from services.common.pb.robocritic.v1 import steering_pb2, steering_pb2_grpc
+from services.observability import metrics as obs_metrics
+from services.observability.logs import configure_logging
 from services.orchestrator.grpc_service import SteeringServicer
 from services.orchestrator.recording import make_recorder
 from services.orchestrator.service import SteeringService, resolve_knobs
@@ -118,6 +120,8 @@ class OrchestratorServer:
         self.tls = bool(settings.orchestrator.tls_cert)
         self._sweeper: asyncio.Task[None] | None = None
         self._drained = False
+        self.metrics_server: Any = None  # the /metrics port (orchestrator.metrics_port > 0)
+        self.metrics_port = 0
 
     async def start(self) -> None:
         await self.server.start()
@@ -126,6 +130,10 @@ class OrchestratorServer:
         if self.service.recorder.enabled:
             self._sweeper = asyncio.create_task(self._sweep())
         orch = self.settings.orchestrator
+        if int(getattr(orch, "metrics_port", 0) or 0) > 0:
+            port = int(orch.metrics_port)
+            self.metrics_server, self.metrics_port = obs_metrics.start_metrics_server(port, orch.host)
+            log.info("orchestrator metrics on http://%s:%d/metrics", orch.host, self.metrics_port)
         log.info("orchestrator serving on port %d (tls=%s, auth=%s)", self.port, self.tls, bool(orch.auth_token))
         if orch.auth_token and not self.tls and orch.host not in ("127.0.0.1", "localhost", "::1"):
             log.warning("orchestrator.auth_token is set without TLS on %s: the token crosses the network in "
@@ -137,6 +145,8 @@ class OrchestratorServer:
         while True:
             with contextlib.suppress(Exception):
                 await self.service.sweep_recordings(older_than_s=older)
+            with contextlib.suppress(Exception):  # expired sessions leave the active-sessions gauge here
+                obs_metrics.set_active_sessions(await self.service.store.count())
             await asyncio.sleep(min(60.0, older))
 
     async def drain(self, grace_s: float | None = None) -> None:
@@ -156,6 +166,9 @@ class OrchestratorServer:
         if self._sweeper is not None:
             self._sweeper.cancel()
         await self.service.close()
+        if self.metrics_server is not None:
+            self.metrics_server.shutdown()
+            self.metrics_server.server_close()
         log.info("orchestrator drained in %.2f s", time.monotonic() - t0)
 
     async def stop(self) -> None:
@@ -226,4 +239,6 @@ async def serve_forever(settings: Any, **kwargs: Any) -> None:
 
 
 def run(settings: Any, **kwargs: Any) -> None:
+    if not logging.getLogger().handlers:  # JSON lines with session id and seq (docs/observability.md)
+        configure_logging("INFO", "json")
     asyncio.run(serve_forever(settings, **kwargs))

@@ -25,6 +25,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from services.common.types import Observation
+from services.observability import logs as obs_logs
+from services.observability import metrics as obs_metrics
 from services.orchestrator.sessions import (
     SessionLimitReached,
     SessionOptions,
@@ -197,6 +199,7 @@ class SteeringService:
         policy = getattr(steerer, "policy", None)
         self.action_horizon = int(getattr(policy, "horizon", 0) or self.steering_defaults.horizon)
         self.action_dim = int(getattr(policy, "action_dim", 0) or 0)
+        self._indexed_critic = callable(getattr(getattr(steerer, "critic", None), "compare_set", None))
 
     # ----------------------------------------------------------------------------------- sessions
 
@@ -282,6 +285,8 @@ class SteeringService:
         except SessionStoreError as exc:
             raise Unavailable(str(exc)) from None
         self.recorder.open(rec)
+        obs_logs.bind(rec.session_id)
+        obs_metrics.session_opened(await self._live_sessions())
         log.info("session %s opened by %r: %s", rec.session_id, client_name, opts)
         return OpenedSession(rec.session_id, opts, self.limits, self.action_horizon, self.action_dim)
 
@@ -308,6 +313,8 @@ class SteeringService:
         if rec is None:
             raise SessionNotFound(f"unknown or expired session {session_id[:64]!r}")
         self.recorder.finish(rec, outcome)
+        obs_logs.bind(session_id)
+        obs_metrics.session_ended(outcome, await self._live_sessions())
         log.info("session %s ended (%s): %d steps, %d fallbacks, %d dropped", session_id, outcome,
                  rec.steps, rec.fallbacks, rec.dropped)
         return rec
@@ -341,6 +348,7 @@ class SteeringService:
         """Plan one observation. ``received_at``/``deadline_at`` are ``time.monotonic()`` instants: when the
         observation arrived and when the caller stops waiting (None: no caller deadline)."""
         t_recv = self._mono() if received_at is None else received_at
+        obs_logs.bind(session_id, obs.seq)
         if self.draining:
             raise Unavailable("server is draining; reconnect to another replica")
         rec = session if session is not None else await self.get_session(session_id)
@@ -383,7 +391,15 @@ class SteeringService:
             queue_ms=(t_plan - t_recv) * 1e3, total_ms=(self._mono() - t_recv) * 1e3, record=updated,
         )
         self.recorder.record_step(updated, obs, reply)
+        obs_metrics.observe_step(reply, debias=opts.debias, indexed_critic=self._indexed_critic)
         return reply
+
+    async def _live_sessions(self) -> int | None:
+        """Live sessions in the store, for the active-sessions gauge (None if the store cannot say)."""
+        try:
+            return int(await self.store.count())
+        except Exception:
+            return None
 
     # ------------------------------------------------------------------------------------ draining
 

@@ -60,6 +60,7 @@ def test_fallback_steps_record_absent_frames_and_failure_outcome(tmp_path):
     assert list(x["fallback_reason"]) == ["critic_deadline"] * 2
     # The steering core drops the frames of a step whose critic was late: nothing to record.
     assert not x["pred_frames_valid"].any() and np.isnan(x["pairwise"]).all() and np.isnan(x["votes"]).all()
+    assert all(d for d in x["fallback_detail"])  # the detail message travels with the reason code
     assert (x["candidate_indices"][:, 0] == 0).all()  # the candidates are still there
 
 
