@@ -1,0 +1,112 @@
+"""``robocritic worldmodel train``: fine-tune HunyuanVideo-1.5 i2v with action cross-attention on recorded
+episodes. Defaults follow the paper's table (33 frames at 848x480, LoRA rank 64, lr 1e-4 / 1e-5, weight
+decay 0.01, effective batch 32, 4000 steps, bf16 on GPU). Writes ``action_config.json``,
+``action_blocks.safetensors``, ``lora.safetensors`` and ``train_log.jsonl`` into ``--out``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", required=True, help="episode folder (EpisodeStore)")
+    p.add_argument("--base", required=True, help="local HunyuanVideo-1.5 image-to-video checkpoint folder")
+    p.add_argument("--out", required=True, help="folder for the trained action blocks and LoRA")
+    p.add_argument("--task", default=None, help="only episodes of this task")
+    p.add_argument("--kind", default=None, help="only episodes of this kind (demo, rollout, ...)")
+    p.add_argument("--frames", type=int, default=33)
+    p.add_argument("--height", type=int, default=480)
+    p.add_argument("--width", type=int, default=848)
+    p.add_argument("--hop", type=int, default=4, help="stored frames between clip starts")
+    p.add_argument("--steps", type=int, default=4000, help="optimiser steps")
+    p.add_argument("--batch-size", type=int, default=1, help="clips per micro-batch")
+    p.add_argument("--grad-accum", type=int, default=32, help="micro-batches per optimiser step")
+    p.add_argument("--action-lr", type=float, default=1e-4)
+    p.add_argument("--lora-lr", type=float, default=1e-5)
+    p.add_argument("--weight-decay", type=float, default=0.01)
+    p.add_argument("--lora-rank", type=int, default=64, help="0: no LoRA, action blocks only")
+    p.add_argument("--optimizer", choices=("adamw", "muon"), default="adamw")
+    p.add_argument("--token-dim", type=int, default=512)
+    p.add_argument("--xattn-dim", type=int, default=512)
+    p.add_argument("--heads", type=int, default=8, help="heads of the action encoder and cross-attention")
+    p.add_argument("--prompt-tokens", type=int, default=128, help="prompt token budget (padding is masked)")
+    p.add_argument("--glyph-tokens", type=int, default=32, help="ByT5 glyph-text token budget")
+    p.add_argument("--encoder-layers", type=int, default=4)
+    p.add_argument("--shift", type=float, default=None,
+                   help="noise-level shift for training sigmas (default: the checkpoint scheduler's shift)")
+    p.add_argument("--device", default="auto", help="auto (cuda if present), cuda, cpu")
+    p.add_argument("--gradient-checkpointing", choices=("auto", "on", "off"), default="auto",
+                   help="auto: on for cuda (33x848x480 does not fit without it), off for cpu")
+    p.add_argument("--cache-encodings", action="store_true",
+                   help="keep every clip's VAE latents and image/prompt conditioning in memory after first use")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--log-every", type=int, default=10)
+    p.add_argument("--save-every", type=int, default=500)
+
+
+def run(args: argparse.Namespace, settings) -> int:
+    import torch
+
+    from services.sim.dataset import EpisodeStore
+    from services.worldmodel.hunyuan.conditioning import load_pipeline, make_conditioner
+    from services.worldmodel.hunyuan.config import ActionConfig
+    from services.worldmodel.hunyuan.data import ClipDataset, batches
+    from services.worldmodel.hunyuan.model import ActionConditionedTransformer
+    from services.worldmodel.hunyuan.training import Trainer, make_optimizers, param_groups
+    from services.worldmodel.hunyuan.weights import add_lora, save_trained, set_trainable
+
+    device = torch.device("cuda" if args.device == "auto" and torch.cuda.is_available() else
+                          ("cpu" if args.device == "auto" else args.device))
+    dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
+    torch.manual_seed(args.seed)
+
+    store = EpisodeStore(args.data)
+    indices = store.select(task=args.task, kind=args.kind)
+    dataset = ClipDataset(store, args.frames, indices=indices, hop=args.hop)
+    step_dim = store.read_array(indices[0], "actions").shape[1]
+    pipe = load_pipeline(args.base, dtype=dtype, device=device)
+    config = ActionConfig(
+        step_action_dim=int(step_dim), frame_stride=dataset.frame_stride, token_dim=args.token_dim,
+        encoder_layers=args.encoder_layers, encoder_heads=args.heads, xattn_dim=args.xattn_dim,
+        xattn_heads=args.heads, temporal_ratio=pipe.vae.temporal_compression_ratio, num_frames=args.frames,
+        height=args.height, width=args.width, prompt_tokens=args.prompt_tokens, glyph_tokens=args.glyph_tokens,
+        lora_rank=args.lora_rank, lora_alpha=args.lora_rank,
+        base_model=str(Path(args.base).resolve()),
+    )
+    model = ActionConditionedTransformer(pipe.transformer, config).to(device)
+    add_lora(model, args.lora_rank)
+    set_trainable(model, torch.float32)
+    ckpt = args.gradient_checkpointing
+    model.gradient_checkpointing = ckpt == "on" or (ckpt == "auto" and device.type == "cuda")
+    pipe.vae.requires_grad_(False)
+    conditioner = make_conditioner(pipe, config)
+    groups = param_groups(model, args.action_lr, args.lora_lr, args.weight_decay)
+    trainer = Trainer(model, conditioner, make_optimizers(groups, args.optimizer),
+                      shift=args.shift or float(pipe.scheduler.config.get("shift", 1.0)), dtype=dtype, seed=args.seed,
+                      cache_encodings=args.cache_encodings)
+    n_train = sum(p.numel() for g in groups for p in g["params"])
+    log.info("%d clips from %d episodes; %.1fM trainable parameters on %s", len(dataset), len(indices),
+             n_train / 1e6, device)
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    it = batches(dataset, args.batch_size, args.seed)
+    t0 = time.perf_counter()
+    with open(out / "train_log.jsonl", "w", encoding="utf-8") as logf:
+        for step in range(1, args.steps + 1):
+            loss = trainer.step([next(it) for _ in range(args.grad_accum)])
+            logf.write(json.dumps({"step": step, "loss": loss, "elapsed_s": time.perf_counter() - t0}) + "\n")
+            if step % args.log_every == 0 or step == args.steps:
+                logf.flush()
+                log.info("step %d/%d loss %.5f", step, args.steps, loss)
+            if step % args.save_every == 0 and step < args.steps:
+                save_trained(model, out)
+    save_trained(model, out)
+    print(f"saved {out} after {args.steps} steps, last loss {loss:.5f}")
+    return 0
