@@ -15,9 +15,10 @@ from typing import Any
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--mode", choices=("embedded", "ray"), default="ray",
+    p.add_argument("--mode", choices=("embedded", "ray", "join"), default="ray",
                    help="ray (default): a local Ray Serve application for the models; embedded: the models "
-                        "in this process, no Ray (what the demo uses on small machines)")
+                        "in this process, no Ray (what the demo uses on small machines); join: the orchestrator "
+                        "of a Ray cluster whose Serve app is already deployed (KubeRay, compose), never (re)deploying it")
     p.add_argument("--grpc-port", type=int, default=None, help="orchestrator port (settings orchestrator.grpc_port)")
     p.add_argument("--http-port", type=int, default=None, help="REST port (settings http.port)")
     p.add_argument("--ray-cpus", type=int, default=None, help="CPUs for the local Ray cluster (ray mode)")
@@ -59,6 +60,12 @@ def run(args: argparse.Namespace, settings: Any) -> int:
             from services.stack import ray_steerer
 
             stack = Stack(settings, "ray", steerer=ray_steerer(settings, num_cpus=args.ray_cpus))
+        elif args.mode == "join":
+            os.environ.setdefault("RAY_AUTH_MODE", "disabled")
+            from services.serve_join import join_steerer
+
+            # The app belongs to the cluster: this process only orchestrates (and never shuts Serve down).
+            stack = Stack(settings, "join", steerer=join_steerer(settings), rest=False)
         else:
             stack = Stack(settings, "embedded")
             stack.load()

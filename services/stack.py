@@ -27,7 +27,7 @@ from services.orchestrator.server import OrchestratorServer, build_server
 from services.orchestrator.steerer import Steerer, StepOptions
 
 log = logging.getLogger(__name__)
-MODES = ("embedded", "ray")
+MODES = ("embedded", "ray", "join")  # join: over an app the cluster deployed (services/serve_join.py)
 
 
 def embedded_steerer(settings: Any) -> Steerer:
@@ -85,7 +85,12 @@ class Stack:
     def load(self) -> Steerer:
         """Load the models (blocking; call before the event loop in ``ray`` mode)."""
         if self._steerer is None:
-            self._steerer = embedded_steerer(self.settings) if self.mode == "embedded" else ray_steerer(self.settings)
+            if self.mode == "join":
+                from services.serve_join import join_steerer
+
+                self._steerer = join_steerer(self.settings)
+            else:
+                self._steerer = embedded_steerer(self.settings) if self.mode == "embedded" else ray_steerer(self.settings)
         return self._steerer
 
     @property

@@ -21,6 +21,8 @@ _REGISTRY = Registry("critic", {
     "vlm": "services.critic.vlm.critic:VLMCritic.from_pretrained",
     # The small CPU critic trained on the policy's own rollouts (safetensors + config.json).
     "compact": "services.critic.compact:CompactCritic.load",
+    # A modelled-cost stand-in for load tests (services/loadtest/latency.py).
+    "latency": "services.loadtest.latency:load_critic",
 })
 
 

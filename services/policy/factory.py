@@ -15,7 +15,8 @@ from services.policy.interface import Policy
 Loader = Callable[..., Policy]
 
 # name -> "module:callable"; the callable is called as fn(path, **kw) and returns a Policy.
-_REGISTRY = Registry("policy", {"diffusion": "services.policy.diffusion.checkpoint:load_checkpoint"})
+_REGISTRY = Registry("policy", {"diffusion": "services.policy.diffusion.checkpoint:load_checkpoint",
+                                "latency": "services.loadtest.latency:load_policy"})
 
 
 # Plain functions, not bound methods of _REGISTRY: Serve pickles deployment classes by value, and a bound

@@ -27,7 +27,8 @@ def _load_sim(settings: WorldModelSettings, **kw: Any) -> WorldModel:
     return SimWorldModel(camera=settings.camera, size=settings.image_size, workers=settings.workers, **kw)
 
 
-_REGISTRY = Registry("world model", {"sim": _load_sim, "hunyuan": "services.worldmodel.hunyuan.backend:load"})
+_REGISTRY = Registry("world model", {"sim": _load_sim, "hunyuan": "services.worldmodel.hunyuan.backend:load",
+                                     "latency": "services.loadtest.latency:load_worldmodel"})
 
 
 # Plain functions, not bound methods of _REGISTRY: Serve pickles deployment classes by value, and a bound

@@ -1,0 +1,40 @@
+# GPUs (override on top of compose.yaml + compose.ray.yaml): the CUDA image, the Ray head gets the
+# host's NVIDIA GPUs (device reservation), and the world model, critic and policy replicas ask for them.
+# Needs the NVIDIA Container Toolkit on the host.
+services:
+  ray-head:
+    image: ${ROBOCRITIC_IMAGE:-robocritic:gpu}
+    build:
+      context: ..
+      dockerfile: deploy/Dockerfile
+      args:
+        TORCH_INDEX: https://download.pytorch.org/whl/cu128
+        EXTRAS: sim,vlm
+    environment:
+      # Read by services.app:app_builder on the head (ROBOCRITIC_<SECTION>__<KEY>): the paper's
+      # Qwen2.5-VL critic from a local checkpoint and the policy on the GPU. The world model stays the
+      # simulator until the video backend lands (then: ROBOCRITIC_WORLDMODEL__BACKEND/PATH/NUM_GPUS).
+      ROBOCRITIC_CRITIC__BACKEND: vlm
+      ROBOCRITIC_CRITIC__PATH: /models/critic
+      ROBOCRITIC_CRITIC__NUM_GPUS: "0.5"
+      ROBOCRITIC_POLICY__NUM_GPUS: "0.25"
+      NVIDIA_VISIBLE_DEVICES: all
+    volumes:
+      - ${ROBOCRITIC_MODELS_DIR:-./models}:/models:ro
+    shm_size: 16gb
+    deploy:
+      resources:
+        reservations:
+          devices:
+            - driver: nvidia
+              count: all
+              capabilities: [gpu]
+
+  orchestrator:
+    image: ${ROBOCRITIC_IMAGE:-robocritic:gpu}
+    build:
+      context: ..
+      dockerfile: deploy/Dockerfile
+      args:
+        TORCH_INDEX: https://download.pytorch.org/whl/cu128
+        EXTRAS: sim,vlm

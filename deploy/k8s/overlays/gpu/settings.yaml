@@ -1,0 +1,40 @@
+# GPU settings (replaces the base ConfigMap's file). The video backend registers as "hunyuan" in
+# services/worldmodel/factory.py when it lands; until then this overlay renders and validates but the
+# app cannot deploy its world model (tests/unit/deploy checks that this is the only missing backend).
+steering:
+  num_samples: 100
+  num_candidates: 5
+  deadline_s: 25.0
+policy:
+  backend: diffusion
+  path: /models/policy
+  num_replicas: 1
+  num_cpus: 1.0
+  num_gpus: 0.25
+  max_batch_size: 16
+worldmodel:
+  backend: hunyuan
+  path: /models/worldmodel
+  num_replicas: 1
+  num_cpus: 8.0
+  num_gpus: 8.0
+  inference_steps: 10
+critic:
+  backend: vlm
+  path: /models/critic
+  num_replicas: 1
+  num_cpus: 2.0
+  num_gpus: 0.75
+  max_batch_size: 8
+orchestrator:
+  host: 0.0.0.0
+  grpc_port: 50051
+  session_store: redis
+  redis_url: redis://robocritic-redis:6379/0
+  max_sessions: 256
+  max_concurrent_steps: 16
+  max_queued_steps: 32
+  drain_grace_s: 10.0
+http:
+  host: 0.0.0.0
+  port: 8000

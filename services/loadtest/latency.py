@@ -1,0 +1,296 @@
+"""Latency-model backends: the policy, world model and critic as sleeps that follow a :class:`CostModel`.
+
+They return correctly shaped outputs (``[n, H, D]`` float32 chunks, ``[K, s, s, 3]`` uint8 frames, ``[P]``
+probabilities) and cost no CPU while they "compute" (``asyncio.sleep``), so the orchestrator's scheduling,
+admission and fallback can be load-tested on a laptop. Every method is ``async def``: the steering core
+awaits them on its event loop, so concurrent steps overlap exactly as they would on real GPUs.
+
+* The policy and the critic are serial batch servers: requests arriving while one batch runs (or within
+  ``batch_wait_s`` of the first) form the next batch, up to ``*_max_batch``; one batch costs
+  ``policy_s(B)`` / ``critic_s(B)``.
+* The world model places each step's K videos on a first-come-first-served pool of ``gpus`` slots (a
+  video holds ``gpus_per_video`` of them for ``video_s``). A step the orchestrator gives up on (deadline)
+  is cancelled and releases its slots at once. The pool integrates busy slot-seconds; with
+  ``stats_file`` set it writes them there every 0.1 s (JSON), which is how the load test reads the GPU-slot
+  utilisation of a server in another process.
+
+Registered as backend ``"latency"`` of each factory by :func:`register`; the section's ``path`` is the cost
+model's JSON file (:meth:`CostModel.write`; empty = the ``paper-a100`` defaults).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import os
+import time
+from collections import deque
+from collections.abc import Awaitable, Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from services.loadtest.costmodel import CostModel
+
+BACKEND = "latency"
+
+
+class SlotPool:
+    """``slots`` identical GPUs handed out first come, first served (a request for ``n`` waits until it is
+    at the head of the queue and ``n`` are free). Counts busy slot-seconds."""
+
+    def __init__(self, slots: int, clock: Callable[[], float] = time.monotonic) -> None:
+        if slots < 1:
+            raise ValueError(f"slots must be >= 1, got {slots}")
+        self.slots, self.free, self._clock = int(slots), int(slots), clock
+        self._waiters: deque[tuple[int, asyncio.Future[None]]] = deque()
+        self._busy_s, self._mark = 0.0, clock()
+
+    def _account(self) -> None:
+        now = self._clock()
+        self._busy_s += (self.slots - self.free) * (now - self._mark)
+        self._mark = now
+
+    def busy_slot_seconds(self) -> float:
+        self._account()
+        return self._busy_s
+
+    @property
+    def queued(self) -> int:
+        return len(self._waiters)
+
+    async def acquire(self, n: int) -> None:
+        if not 1 <= n <= self.slots:
+            raise ValueError(f"cannot take {n} of {self.slots} slots")
+        if not self._waiters and self.free >= n:
+            self._account()
+            self.free -= n
+            return
+        fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        entry = (n, fut)
+        self._waiters.append(entry)
+        try:
+            await fut
+        except asyncio.CancelledError:
+            if fut.done() and not fut.cancelled():  # granted, then cancelled before it ran: give back
+                self.release(n)
+            else:
+                with contextlib.suppress(ValueError):
+                    self._waiters.remove(entry)
+                self._wake()
+            raise
+
+    def release(self, n: int) -> None:
+        self._account()
+        self.free += n
+        if self.free > self.slots:
+            raise RuntimeError("released more slots than were taken")
+        self._wake()
+
+    def _wake(self) -> None:
+        while self._waiters and self._waiters[0][1].done():  # a cancelled waiter at the head
+            self._waiters.popleft()
+        while self._waiters and self._waiters[0][0] <= self.free:
+            n, fut = self._waiters.popleft()
+            if fut.done():
+                continue
+            self._account()
+            self.free -= n
+            fut.set_result(None)
+
+
+class Batcher:
+    """A serial batch server: ``await submit(item)`` -> that item's result from ``run(items)``. One batch
+    runs at a time; the next one forms while it runs. A cancelled caller's item is dropped if its batch
+    has not started."""
+
+    def __init__(self, run: Callable[[list[Any]], Awaitable[list[Any]]], max_batch: int, wait_s: float) -> None:
+        self._run, self.max_batch, self.wait_s = run, int(max_batch), float(wait_s)
+        self._queue: deque[tuple[Any, asyncio.Future[Any]]] = deque()
+        self._worker: asyncio.Task[None] | None = None
+        self._arrived: asyncio.Event | None = None
+        self.batches = 0
+        self.items = 0
+
+    async def submit(self, item: Any) -> Any:
+        loop = asyncio.get_running_loop()
+        if self._arrived is None:
+            self._arrived = asyncio.Event()
+        fut: asyncio.Future[Any] = loop.create_future()
+        self._queue.append((item, fut))
+        self._arrived.set()
+        if self._worker is None or self._worker.done():
+            self._worker = loop.create_task(self._loop())
+        return await fut
+
+    async def _loop(self) -> None:
+        assert self._arrived is not None
+        while True:
+            self._queue = deque(e for e in self._queue if not e[1].done())
+            if not self._queue:
+                return
+            if len(self._queue) < self.max_batch and self.wait_s > 0:
+                with contextlib.suppress(TimeoutError):
+                    async with asyncio.timeout(self.wait_s):
+                        while len(self._queue) < self.max_batch:
+                            self._arrived.clear()
+                            await self._arrived.wait()
+            batch = []
+            while self._queue and len(batch) < self.max_batch:
+                item, fut = self._queue.popleft()
+                if not fut.done():
+                    batch.append((item, fut))
+            if not batch:
+                continue
+            self.batches += 1
+            self.items += len(batch)
+            try:
+                results = await self._run([item for item, _ in batch])
+            except Exception as exc:
+                for _, fut in batch:
+                    if not fut.done():
+                        fut.set_exception(exc)
+                continue
+            for (_, fut), res in zip(batch, results, strict=True):
+                if not fut.done():
+                    fut.set_result(res)
+
+    def mean_batch(self) -> float:
+        return self.items / self.batches if self.batches else 0.0
+
+
+async def _sleep(model_s: float, scale: float) -> None:
+    await asyncio.sleep(model_s * scale)
+
+
+class LatencyPolicy:
+    """``sample(obs, n)`` -> float32 ``[n, horizon, action_dim]`` after ``policy_s(batch)``."""
+
+    def __init__(self, cost: CostModel, seed: int = 0) -> None:
+        self.cost = cost
+        self.horizon, self.action_dim = cost.horizon, cost.action_dim
+        self._rng = np.random.default_rng(seed)
+        self._batcher = Batcher(self._run, cost.policy_max_batch, cost.batch_wait_s * cost.time_scale)
+
+    async def _run(self, ns: list[int]) -> list[np.ndarray]:
+        await _sleep(self.cost.policy_s(len(ns)), self.cost.time_scale)
+        return [self._rng.uniform(-1, 1, (n, self.horizon, self.action_dim)).astype(np.float32) for n in ns]
+
+    async def sample(self, obs: Any, n: int) -> np.ndarray:
+        if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
+            raise ValueError(f"n must be a positive integer, got {n!r}")
+        return await self._batcher.submit(int(n))
+
+    def stats(self) -> dict[str, Any]:
+        return {"batches": self._batcher.batches, "requests": self._batcher.items,
+                "mean_batch": self._batcher.mean_batch()}
+
+
+class LatencyWorldModel:
+    """``predict(obs, candidates [K, H, D])`` -> uint8 ``[K, s, s, 3]`` once all K videos have run on the
+    slot pool (frame k is filled with the value k, so a test can tell the candidates apart)."""
+
+    def __init__(self, cost: CostModel) -> None:
+        self.cost = cost
+        self.pool = SlotPool(cost.gpus)
+        self.videos = self.cancelled = self.steps = 0
+        self._writer: asyncio.Task[None] | None = None
+
+    async def _video(self) -> None:
+        g = self.cost.gpus_per_video
+        await self.pool.acquire(g)
+        try:
+            await _sleep(self.cost.video_s, self.cost.time_scale)
+            self.videos += 1
+        except asyncio.CancelledError:
+            self.cancelled += 1
+            raise
+        finally:
+            self.pool.release(g)
+
+    async def predict(self, obs: Any, candidates: np.ndarray) -> np.ndarray:
+        c = np.asarray(candidates)
+        if c.ndim != 3 or c.shape[0] < 1:
+            raise ValueError(f"candidates must be [K, H, D] with K >= 1, got {c.shape}")
+        if self.cost.stats_file and (self._writer is None or self._writer.done()):
+            self._writer = asyncio.get_running_loop().create_task(self._write_stats())
+        k = c.shape[0]
+        tasks = [asyncio.ensure_future(self._video()) for _ in range(k)]
+        try:
+            await asyncio.gather(*tasks)
+        except BaseException:
+            for t in tasks:
+                t.cancel()
+            raise
+        self.steps += 1
+        s = self.cost.frame_size
+        return np.broadcast_to(np.arange(k, dtype=np.uint8)[:, None, None, None], (k, s, s, 3)).copy()
+
+    def stats(self) -> dict[str, Any]:
+        return {"t": time.monotonic(), "slots": self.pool.slots, "busy_slot_s": self.pool.busy_slot_seconds(),
+                "free": self.pool.free, "queued_videos": self.pool.queued, "videos": self.videos,
+                "cancelled_videos": self.cancelled, "steps": self.steps, "time_scale": self.cost.time_scale}
+
+    async def _write_stats(self) -> None:
+        path = Path(self.cost.stats_file)
+        tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
+        while True:
+            tmp.write_text(json.dumps(self.stats()))
+            os.replace(tmp, path)  # readers never see a half-written file
+            await asyncio.sleep(0.1)
+
+
+class LatencyCritic:
+    """``compare_set`` / ``compare`` -> float64 ``[P]`` probabilities after ``critic_s(batch)``; one batch
+    holds whole steps (all pairs of a step answered together, as the paper's critic does)."""
+
+    def __init__(self, cost: CostModel, seed: int = 0) -> None:
+        self.cost = cost
+        self._rng = np.random.default_rng(seed)
+        self._batcher = Batcher(self._run, cost.critic_max_batch, cost.batch_wait_s * cost.time_scale)
+
+    async def _run(self, pair_counts: list[int]) -> list[np.ndarray]:
+        await _sleep(self.cost.critic_s(len(pair_counts)), self.cost.time_scale)
+        return [self._rng.uniform(0.0, 1.0, p) for p in pair_counts]
+
+    async def compare_set(self, task: str, frames: np.ndarray, a_idx: np.ndarray, b_idx: np.ndarray) -> np.ndarray:
+        a, b = np.asarray(a_idx), np.asarray(b_idx)
+        k = len(frames)
+        if a.shape != b.shape or a.ndim != 1 or (a.size and (min(a.min(), b.min()) < 0 or max(a.max(), b.max()) >= k)):
+            raise ValueError(f"a_idx/b_idx must be equal-length index vectors into {k} frames")
+        return await self._batcher.submit(int(a.size))
+
+    async def compare(self, task: str, frames_a: np.ndarray, frames_b: np.ndarray) -> np.ndarray:
+        if len(frames_a) != len(frames_b):
+            raise ValueError(f"frames_a ({len(frames_a)}) and frames_b ({len(frames_b)}) differ in length")
+        return await self._batcher.submit(len(frames_a))
+
+    def stats(self) -> dict[str, Any]:
+        return {"batches": self._batcher.batches, "requests": self._batcher.items,
+                "mean_batch": self._batcher.mean_batch()}
+
+
+# ------------------------------------------------------------------------------------------- loaders
+def load_policy(path: str | None = None, **_: Any) -> LatencyPolicy:
+    return LatencyPolicy(CostModel.load(path))
+
+
+def load_worldmodel(settings: Any, **_: Any) -> LatencyWorldModel:
+    return LatencyWorldModel(CostModel.load(getattr(settings, "path", "") or None))
+
+
+def load_critic(path: str | None = None, **_: Any) -> LatencyCritic:
+    return LatencyCritic(CostModel.load(path))
+
+
+def register() -> None:
+    """Register ``"latency"`` with the three factories (idempotent)."""
+    from services.critic import factory as critic_factory
+    from services.policy import factory as policy_factory
+    from services.worldmodel import factory as wm_factory
+
+    policy_factory.register_backend(BACKEND, "services.loadtest.latency:load_policy", replace=True)
+    wm_factory.register_backend(BACKEND, "services.loadtest.latency:load_worldmodel", replace=True)
+    critic_factory.register_backend(BACKEND, "services.loadtest.latency:load_critic", replace=True)

@@ -1,0 +1,78 @@
+"""``robocritic loadtest`` end to end (as ``python -m services.loadtest.cli``): its own stack in a child
+process with the latency backends, simulated robots over gRPC on loopback, the JSON report and the PNG;
+overload is refused quickly with RESOURCE_EXHAUSTED; bad input exits 2 naming the option. Time scale
+0.01: a 25 s model step sleeps 0.25 s."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
+
+
+def _run(tmp_path, *args: str, timeout: float = 90) -> tuple[subprocess.CompletedProcess, dict | None]:
+    out = tmp_path / "lt.json"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ROBOCRITIC_")} | {"OMP_NUM_THREADS": "1"}
+    proc = subprocess.run([sys.executable, "-m", "services.loadtest.cli", "--out", str(out), *args],
+                          capture_output=True, text=True, timeout=timeout, env=env)
+    return proc, (json.loads(out.read_text()) if out.is_file() else None)
+
+
+def test_sweep_reports_latency_fallback_and_utilisation(tmp_path):
+    proc, rep = _run(tmp_path, "--preset", "distilled-a100", "--time-scale", "0.01", "--robots", "1,2",
+                     "--load", "1", "--duration", "120", "--warmup", "20")
+    assert rep is not None, proc.stderr
+    assert {"budget_s", "points", "capacity_robots", "ideal_robots", "command"} <= set(rep)
+    assert rep["budget_s"] == 25.0 and rep["ideal_robots"] == 6 and rep["time_scale"] == 0.01
+    assert rep["command"].startswith("python -m services.loadtest.cli") and "--robots 1,2" in rep["command"]
+    pts = {p["robots"]: p for p in rep["points"]}
+    assert set(pts) == {1, 2}
+    for p in pts.values():
+        assert {"robots", "p50_s", "p95_s", "p99_s", "fallback_rate", "utilisation"} <= set(p)
+        assert p["steps"] > 0 and p["failed"] == 0, p
+        assert p["p50_s"] <= p["p95_s"] <= p["p99_s"] <= rep["budget_s"] + 1.0
+    one = pts[1]
+    # a lone step is policy + one wave of videos + critic = 7.3 model s; ~13 cycles in the window
+    assert 7.3 <= one["p50_s"] < 7.3 + 4.0, one
+    assert one["fallback_rate"] == 0.0
+    # 5 of 8 slots busy for 6.25 s of every ~9 s cycle
+    assert 0.25 < one["utilisation"] < 0.55, one
+    assert pts[2]["utilisation"] > one["utilisation"]
+    assert pts[2]["throughput_steps_per_s"] > one["throughput_steps_per_s"]
+    assert proc.returncode == (0 if rep["passed_at_load"] else 1)
+    assert (tmp_path / "lt.png").stat().st_size > 10_000
+    assert "exit code 0" in rep["stack"]  # the stack under test drained and stopped cleanly
+
+
+def test_overload_is_refused_quickly_and_queues_stay_bounded(tmp_path):
+    proc, rep = _run(tmp_path, "--preset", "distilled-a100", "--time-scale", "0.01", "--robots", "6",
+                     "--load", "6", "--duration", "80", "--warmup", "10",
+                     "--max-concurrent-steps", "1", "--max-queued-steps", "0")
+    assert rep is not None, proc.stderr
+    (p,) = rep["points"]
+    assert p["errors"].get("RESOURCE_EXHAUSTED", 0) > 0, p
+    assert set(p["errors"]) <= {"RESOURCE_EXHAUSTED"}, p
+    # refusals come back in a fraction of a real second, never after waiting out a step
+    assert p["failed_p99_s"] * rep["time_scale"] < 0.25, p
+    # admitted steps still answer within their deadline (no queue grows behind the one planning slot)
+    assert p["max_s"] <= rep["budget_s"] + 1.0, p
+    assert not p["passed"] and proc.returncode == 1
+    assert rep["capacity_robots"] == 0
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--time-scale", "2"], "--time-scale"),
+    (["--target", "10.0.0.7:50051"], "--target"),
+    (["--robots", "0-3"], "--robots"),
+    (["--cost", "gpus=0"], "'gpus'"),
+    (["--preset", "nope"], "--preset"),
+    (["--duration", "100000", "--time-scale", "1"], "--max-wall-s"),
+])
+def test_bad_input_exits_2_naming_the_option(tmp_path, args, needle):
+    proc, rep = _run(tmp_path, *args, timeout=30)
+    assert proc.returncode == 2 and needle in proc.stderr and rep is None, proc.stderr

@@ -1,0 +1,128 @@
+"""The latency-model backends: shapes, batching, FIFO GPU slots, cancellation, utilisation accounting.
+Time scale 0.002-0.01: every test sleeps a few tens of ms and burns no CPU."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import time
+
+import numpy as np
+import pytest
+
+from services.common.types import Observation
+from services.loadtest import latency
+from services.loadtest.costmodel import CostModel
+
+OBS = Observation(task="t", state=np.zeros(4, np.float32))
+
+
+def _cm(**kw) -> CostModel:
+    return CostModel(time_scale=0.002, **kw)  # a 25 s video sleeps 50 ms
+
+
+@pytest.mark.asyncio
+async def test_slot_pool_is_fifo_and_counts_busy_time():
+    pool = latency.SlotPool(2)
+    order = []
+
+    async def job(name, n, hold):
+        await pool.acquire(n)
+        order.append(name)
+        await asyncio.sleep(hold)
+        pool.release(n)
+
+    t0 = time.monotonic()
+    await asyncio.gather(job("a", 1, 0.05), job("b", 2, 0.02), job("c", 1, 0.0))
+    # b needs both slots: c (which would fit beside a) must not overtake it
+    assert order == ["a", "b", "c"]
+    assert pool.free == 2
+    busy = pool.busy_slot_seconds()
+    assert 0.05 + 2 * 0.02 - 0.005 <= busy <= (time.monotonic() - t0) * 2
+    with pytest.raises(ValueError, match="cannot take 3 of 2 slots"):
+        await pool.acquire(3)
+
+
+@pytest.mark.asyncio
+async def test_cancelled_waiter_leaves_the_queue_and_wakes_the_next():
+    pool = latency.SlotPool(1)
+    await pool.acquire(1)
+    waiter = asyncio.ensure_future(pool.acquire(1))
+    await asyncio.sleep(0)
+    assert pool.queued == 1
+    waiter.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await waiter
+    assert pool.queued == 0
+    pool.release(1)
+    assert pool.free == 1
+
+
+@pytest.mark.asyncio
+async def test_world_model_places_videos_in_waves_and_reports_stats(tmp_path):
+    stats = tmp_path / "s.json"
+    wm = latency.LatencyWorldModel(_cm(stats_file=str(stats)))
+    cands = np.zeros((5, 32, 4), np.float32)
+    t0 = time.monotonic()
+    a, b = await asyncio.gather(wm.predict(OBS, cands), wm.predict(OBS, cands))
+    took = time.monotonic() - t0
+    assert a.shape == (5, 32, 32, 3) and a.dtype == np.uint8 and list(a[:, 0, 0, 0]) == [0, 1, 2, 3, 4]
+    # 10 videos on 8 slots: two waves of 50 ms
+    assert 0.095 <= took < 0.3
+    s = wm.stats()
+    assert (s["videos"], s["steps"], s["free"]) == (10, 2, 8)
+    assert s["busy_slot_s"] == pytest.approx(10 * 0.05, rel=0.3)
+    await asyncio.sleep(0.15)
+    assert json.loads(stats.read_text())["videos"] == 10
+    with pytest.raises(ValueError, match="candidates must be"):
+        await wm.predict(OBS, np.zeros((5, 4)))
+
+
+@pytest.mark.asyncio
+async def test_a_cancelled_step_frees_its_slots_at_once():
+    wm = latency.LatencyWorldModel(_cm(gpus=2))
+    step = asyncio.ensure_future(wm.predict(OBS, np.zeros((5, 8, 4), np.float32)))
+    await asyncio.sleep(0.01)
+    assert wm.pool.free == 0 and wm.pool.queued == 3
+    step.cancel()
+    with pytest.raises(asyncio.CancelledError):
+        await step
+    await asyncio.sleep(0)
+    assert wm.pool.free == 2 and wm.pool.queued == 0 and wm.cancelled == 2
+
+
+@pytest.mark.asyncio
+async def test_policy_and_critic_batch_concurrent_requests():
+    cm = _cm(batch_wait_s=5.0, policy_max_batch=4)  # wait 10 ms for a batch to fill
+    pol = latency.LatencyPolicy(cm)
+    outs = await asyncio.gather(*(pol.sample(OBS, n) for n in (100, 100, 3, 100, 7)))
+    assert [o.shape for o in outs] == [(100, 32, 4)] * 2 + [(3, 32, 4), (100, 32, 4), (7, 32, 4)]
+    assert all(o.dtype == np.float32 for o in outs)
+    assert pol.stats()["batches"] == 2 and pol.stats()["requests"] == 5  # max batch 4: 4 + 1
+    with pytest.raises(ValueError, match="n must be a positive integer"):
+        await pol.sample(OBS, 0)
+    crit = latency.LatencyCritic(cm)
+    frames = np.zeros((5, 8, 8, 3), np.uint8)
+    i, j = np.triu_indices(5, 1)
+    t0 = time.monotonic()
+    probs = await asyncio.gather(*(crit.compare_set("t", frames, i, j) for _ in range(3)))
+    assert time.monotonic() - t0 < 0.01 * 3 + (1.0 + 2 * 0.25) * 0.002 + 0.05
+    assert all(p.shape == (10,) and np.all((p >= 0) & (p <= 1)) for p in probs)
+    assert crit.stats() == {"batches": 1, "requests": 3, "mean_batch": 3.0}
+    assert (await crit.compare("t", frames[:2], frames[2:4])).shape == (2,)
+    with pytest.raises(ValueError, match="index vectors into 5 frames"):
+        await crit.compare_set("t", frames, np.array([0, 5]), np.array([1, 2]))
+
+
+def test_register_makes_latency_a_backend_of_every_factory(tmp_path):
+    from services.common.settings import load_settings
+    from services.critic.factory import make_critic
+    from services.policy.factory import make_policy
+    from services.worldmodel.factory import make_worldmodel
+
+    latency.register()
+    path = _cm(gpus=3).write(tmp_path / "c.json")
+    s = load_settings(environ={}, overrides={"worldmodel": {"backend": "latency", "path": str(path)}})
+    assert make_worldmodel(s.worldmodel).pool.slots == 3
+    assert isinstance(make_policy("latency", str(path)), latency.LatencyPolicy)
+    assert isinstance(make_critic("latency", str(path)), latency.LatencyCritic)
