@@ -41,7 +41,8 @@ class PolicySettings(_Section):
     backend: str = "diffusion"
     path: str = str(DEFAULT_ASSETS / "policy")
     max_batch_size: int = Field(4, ge=1)
-    batch_wait_timeout_s: float = Field(0.005, ge=0)
+    # 0: a batch is whatever queued while the replica was busy (batching under load, no wait when idle).
+    batch_wait_timeout_s: float = Field(0.0, ge=0)
     num_replicas: int = Field(1, ge=1)
     num_cpus: float = Field(0.5, gt=0)
     num_gpus: float = Field(0.0, ge=0)
@@ -64,7 +65,8 @@ class CriticSettings(_Section):
     backend: str = "compact"
     path: str = str(DEFAULT_ASSETS / "critic")
     max_batch_size: int = Field(64, ge=1)
-    batch_wait_timeout_s: float = Field(0.005, ge=0)
+    # 0: a batch is whatever queued while the replica was busy (batching under load, no wait when idle).
+    batch_wait_timeout_s: float = Field(0.0, ge=0)
     num_replicas: int = Field(1, ge=1)
     num_cpus: float = Field(0.5, gt=0)
     num_gpus: float = Field(0.0, ge=0)
