@@ -39,7 +39,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", choices=("embedded", "ray"), default="embedded", help="how the stack serves the models")
     p.add_argument("--out", default="reports/demo", help="report folder (demo.json, plots, server log)")
     p.add_argument("--startup-timeout", type=float, default=300.0, help="seconds to wait for the stack")
-    p.add_argument("--viewer-episodes", type=int, default=20, help="recorded episodes exported to viewer.html")
+    p.add_argument("--viewer-episodes", type=int, default=None,
+                   help="cap on the recorded episodes exported to viewer.html (default: all)")
 
 
 def _free_port() -> int:
