@@ -149,9 +149,8 @@ def episode_page(row: EpisodeRow, views: list[StepView], links: Links) -> str:
 def vote_matrix(v: StepView) -> str:
     k = len(v.candidates)
     if v.pairwise is None:
-        return (
-            '<p class="muted" id="matrix" data-k="0">No vote matrix: the critic did not finish this step.</p>'
-        )
+        why = "steering was off (no candidates to compare)" if not v.steering else "the critic did not finish this step"
+        return f'<p class="muted" id="matrix" data-k="0">No vote matrix: {why}.</p>'
     head = "".join(f"<th>vs {j}</th>" for j in range(k))
     rows = []
     for c in v.candidates:

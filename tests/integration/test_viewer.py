@@ -232,6 +232,10 @@ def test_the_viewer_shows_the_recorded_sessions(run):
     )
     assert "executed chunk (the base sample: fallback)" in t and "no candidates were formed" in t
     assert httpx.get(f"{run.url}/viewer/episodes/{j}/steps/3", timeout=30).status_code == 404
+    # A base episode (steering off) says so, not that the critic failed.
+    b = next(n for n, m in enumerate(store) if not m.meta["options"]["steering"] and m.meta["steps"] == run.base.replans)
+    t = httpx.get(f"{run.url}/viewer/episodes/{b}/steps/0", timeout=30).text
+    assert "No vote matrix: steering was off" in t and "the critic did not finish" not in t
 
 
 @needs_chromium
