@@ -52,8 +52,8 @@ class PolicyHandle:
     def __init__(self, handle: DeploymentHandle) -> None:
         self.handle = handle
 
-    async def sample(self, obs: Observation, n: int) -> np.ndarray:
-        return await _result(self.handle.sample.remote(obs, int(n)))
+    async def sample(self, obs: Observation, n: int, seed: int | None = None) -> np.ndarray:
+        return await _result(self.handle.sample.remote(obs, int(n), None if seed is None else int(seed)))
 
 
 class WorldModelHandle:

@@ -20,6 +20,7 @@ import logging
 import math
 import secrets
 import time
+import zlib
 from collections.abc import AsyncIterator, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -62,6 +63,12 @@ def resolve_knobs(orchestrator: Any, overrides: Mapping[str, Any] | None = None)
 
 
 # ------------------------------------------------------------------------------------------ domain errors
+
+
+def step_seed(session_seed: int, seq: int) -> int:
+    """The policy's seed for step ``seq`` of a session: reproducible per (session seed, seq), distinct
+    across steps, independent of which other sessions' steps share a batch."""
+    return zlib.crc32(f"{int(session_seed)}|{int(seq)}".encode()) & 0x7FFFFFFF
 
 
 class ServiceError(Exception):
@@ -321,9 +328,10 @@ class SteeringService:
 
     # -------------------------------------------------------------------------------------- steps
 
-    def step_options(self, opts: SessionOptions, budget_s: float) -> StepOptions:
+    def step_options(self, opts: SessionOptions, budget_s: float, seq: int | None = None) -> StepOptions:
         s = self.steering_defaults
         return StepOptions(
+            seed=None if seq is None else step_seed(opts.seed, seq),
             steering=opts.steering,
             num_samples=opts.num_samples,
             num_candidates=opts.num_candidates,
@@ -372,7 +380,7 @@ class SteeringService:
                 if b <= self.steering_defaults.deadline_margin_s:
                     raise DeadlineExceeded("the step's deadline passed while it waited for a planning slot")
                 try:
-                    result = await self.steerer.step(obs, self.step_options(opts, b))
+                    result = await self.steerer.step(obs, self.step_options(opts, b, obs.seq))
                 except StepFailed as exc:
                     if exc.kind == "deadline":
                         raise DeadlineExceeded(str(exc)) from None

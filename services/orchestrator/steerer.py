@@ -14,6 +14,7 @@ all makes the step fail (``StepFailed``): there is then no action to fall back t
 from __future__ import annotations
 
 import asyncio
+import functools
 import inspect
 import time
 from collections.abc import Callable
@@ -56,6 +57,9 @@ class StepOptions:
     debias: bool = False
     gripper_dims: tuple[int, ...] = (3,)
     gripper_weight: float = 0.5
+    # The policy's sampling seed for this step (a session's seed and the step's seq make it): passed to
+    # policies whose ``sample`` takes ``seed=``; None: the policy draws its own noise.
+    seed: int | None = None
 
     @classmethod
     def from_settings(cls, s: Any) -> StepOptions:
@@ -108,6 +112,14 @@ def _check_frames(frames: Any, k: int, opaque_ok: bool) -> Any:
     return f
 
 
+def _takes_seed(fn: Callable[..., Any]) -> bool:
+    try:
+        params = inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
+    return "seed" in params or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+
+
 class Steerer:
     def __init__(
         self,
@@ -128,7 +140,7 @@ class Steerer:
         deadline = t0 + opt.deadline_s - opt.deadline_margin_s
         timings: dict[str, float] = {}
         n = opt.num_samples if opt.steering else 1
-        samples = await self._sample(obs, n, deadline, timings)
+        samples = await self._sample(obs, n, deadline, timings, opt.seed)
         if not opt.steering:
             return self._finish(t0, timings, samples[0], opt, chosen=0, fallback=False, reason="")
         if self.worldmodel is None or self.critic is None:
@@ -155,12 +167,14 @@ class Steerer:
         return self._finish(t0, timings, cands[result.winner], opt, result.winner, False, "",
                             idx=idx, cands=cands, frames=frames, result=result)
 
-    async def _sample(self, obs: Observation, n: int, deadline: float, timings: dict[str, float]) -> np.ndarray:
+    async def _sample(self, obs: Observation, n: int, deadline: float, timings: dict[str, float],
+                      seed: int | None = None) -> np.ndarray:
         t = self._clock()
+        fn: Callable[..., Any] = self.policy.sample
+        if seed is not None and _takes_seed(fn):
+            fn = functools.partial(fn, seed=int(seed))
         try:
-            out = await asyncio.wait_for(
-                self._call("policy", self.policy.sample, obs, n), timeout=max(0.0, deadline - t)
-            )
+            out = await asyncio.wait_for(self._call("policy", fn, obs, n), timeout=max(0.0, deadline - t))
         except TimeoutError as exc:
             raise StepFailed("deadline", "policy did not answer within the step deadline") from exc
         except Exception as exc:

@@ -13,6 +13,7 @@ between processes with its own object transfer.
 from __future__ import annotations
 
 import asyncio
+import functools
 import inspect
 import time
 from collections import Counter, deque
@@ -36,6 +37,13 @@ def deployment_options(settings: PolicySettings) -> dict[str, Any]:
     """``max_ongoing_requests`` leaves room for one full batch running and the next one filling (Serve's
     default of 5 would cap batches at 5)."""
     return replica_options(settings, 2 * settings.max_batch_size)
+
+
+def _takes(fn: Callable[..., Any], name: str) -> bool:
+    try:
+        return name in inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return False
 
 
 def _backend_kwargs(settings: PolicySettings) -> dict[str, Any]:
@@ -64,19 +72,23 @@ class PolicyDeployment:
         )
         self._m_samples = metrics.Counter("robocritic_policy_samples", "action chunks sampled")
 
-    async def sample(self, obs: Observation, n: int) -> np.ndarray:
-        """``n`` i.i.d. chunks for ``obs``: float32 ``[n, H, D]``."""
+    async def sample(self, obs: Observation, n: int, seed: int | None = None) -> np.ndarray:
+        """``n`` i.i.d. chunks for ``obs``: float32 ``[n, H, D]``; ``seed`` makes them reproducible (for
+        backends whose sampling takes seeds), whatever else shares the batch."""
         if not isinstance(obs, Observation):
             raise TypeError(f"obs must be an Observation, got {type(obs).__name__}")
         if isinstance(n, bool) or not isinstance(n, int | np.integer) or not 1 <= int(n) <= MAX_SAMPLES:
             raise ValueError(f"n must be an int in [1, {MAX_SAMPLES}], got {n!r}")
-        out = await self._sample_batch(obs, int(n))
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int | np.integer)):
+            raise ValueError(f"seed must be an int or None, got {seed!r}")
+        out = await self._sample_batch(obs, int(n), None if seed is None else int(seed))
         if isinstance(out, _Failed):
             raise out.exc
         return out
 
     @serve.batch(max_batch_size=4, batch_wait_timeout_s=0.005)
-    async def _sample_batch(self, observations: list[Observation], ns: list[int]) -> list[Any]:
+    async def _sample_batch(self, observations: list[Observation], ns: list[int],
+                            seeds: list[int | None]) -> list[Any]:
         self._record(len(observations))
         groups: dict[int, list[int]] = {}
         for i, n in enumerate(ns):
@@ -85,7 +97,7 @@ class PolicyDeployment:
         for n, idx in groups.items():
             try:
                 t0 = time.perf_counter()
-                chunks = await self._sample_group([observations[i] for i in idx], n)
+                chunks = await self._sample_group([observations[i] for i in idx], n, [seeds[i] for i in idx])
                 self._recent_ms.append((time.perf_counter() - t0) * 1e3)
                 for i, c in zip(idx, chunks, strict=True):
                     out[i] = c
@@ -95,14 +107,24 @@ class PolicyDeployment:
         self._m_samples.inc(sum(ns))
         return out
 
-    async def _sample_group(self, observations: list[Observation], n: int) -> list[np.ndarray]:
-        """One backend call for every observation of the group: ``sample_many`` if the backend has it,
-        else ``sample`` per observation; sync backends run on the model thread, async ones are awaited."""
+    async def _sample_group(self, observations: list[Observation], n: int,
+                            seeds: list[int | None]) -> list[np.ndarray]:
+        """One backend call for every observation of the group: ``sample_many`` if the backend has it
+        (with per-observation ``seeds`` when it takes them), else ``sample`` per observation; sync
+        backends run on the model thread, async ones are awaited."""
         many = getattr(self._policy, "sample_many", None)
+        seeded = any(s is not None for s in seeds)
         if many is not None:
-            out = await self._call(many, observations, n)
+            if seeded and _takes(many, "seeds"):
+                out = await self._call(functools.partial(many, seeds=seeds), observations, n)
+            else:
+                out = await self._call(many, observations, n)
             return list(np.asarray(out, dtype=np.float32))
-        return [np.asarray(await self._call(self._policy.sample, o, n), dtype=np.float32) for o in observations]
+        one = self._policy.sample
+        if seeded and _takes(one, "seed"):
+            return [np.asarray(await self._call(functools.partial(one, seed=s), o, n), dtype=np.float32)
+                    for o, s in zip(observations, seeds, strict=True)]
+        return [np.asarray(await self._call(one, o, n), dtype=np.float32) for o in observations]
 
     async def _call(self, fn: Callable[..., Any], *args: Any) -> Any:
         if inspect.iscoroutinefunction(fn):

@@ -13,7 +13,9 @@ from services.common.types import Observation
 class Policy(Protocol):
     """A stochastic policy: ``sample(obs, n)`` returns ``n`` i.i.d. action chunks, float32 ``[n, H, D]``.
 
-    Implementations may define ``sample`` as ``async def``; the steering core awaits either kind.
+    Implementations may define ``sample`` as ``async def``; the steering core awaits either kind. One
+    optional extension: a ``seed=`` keyword, which the steering core passes when the step has a seed
+    (the session's seed and the step's seq make it), so a session is reproducible.
     """
 
     def sample(self, obs: Observation, n: int) -> np.ndarray: ...

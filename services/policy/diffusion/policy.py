@@ -14,6 +14,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler
+from diffusers.utils.torch_utils import randn_tensor
 
 from services.common.types import Observation
 from services.policy.diffusion.config import PolicyConfig, SchedulerConfig
@@ -50,6 +51,15 @@ def make_inference_scheduler(cfg: SchedulerConfig) -> Any:  # DDIMScheduler | DD
         sched = DDPMScheduler(variance_type="fixed_small", **common)
     sched.set_timesteps(cfg.num_inference_steps)
     return sched
+
+
+def _generator(seed: int | None) -> torch.Generator:
+    g = torch.Generator(device="cpu")
+    if seed is None:
+        g.seed()
+    else:
+        g.manual_seed(int(seed))
+    return g
 
 
 class DiffusionPolicy:
@@ -123,32 +133,41 @@ class DiffusionPolicy:
         """``n`` i.i.d. action chunks for ``obs``: float32 [n, H, D] in env units, clipped to [-1, 1]."""
         return self.sample_many([obs], n, seed=seed)[0]
 
-    def sample_many(self, observations: Sequence[Observation], n: int, seed: int | None = None) -> np.ndarray:
-        """[len(observations), n, H, D]; all observations' candidates share each denoising forward."""
+    def sample_many(self, observations: Sequence[Observation], n: int, seed: int | None = None,
+                    seeds: Sequence[int | None] | None = None) -> np.ndarray:
+        """[len(observations), n, H, D]; all observations' candidates share each denoising forward.
+
+        ``seed`` seeds the whole batch. ``seeds`` (one per observation) gives each observation its own
+        noise stream, so its samples do not depend on which other observations share the batch (up to
+        float rounding of the batched forward): what a server batching many sessions needs. None in
+        ``seeds`` draws that observation's stream at random."""
         if n < 1:
             raise ValueError(f"n must be >= 1, got {n}")
         if not observations:
             raise ValueError("need at least one observation")
+        if seeds is not None and len(seeds) != len(observations):
+            raise ValueError(f"seeds: {len(seeds)} given for {len(observations)} observations")
         hist = np.stack([self.state_history(o.state) for o in observations])  # [M, T_obs, S]
         ids = [self.task_id(o.task) for o in observations]
         m = len(observations)
         state = torch.from_numpy(self.normalizer.state.normalize(hist)).to(self.device)
         state = state.repeat_interleave(n, dim=0)
         task_ids = torch.tensor(ids, dtype=torch.long, device=self.device).repeat_interleave(n)
-        generator = torch.Generator(device="cpu")
-        if seed is None:
-            generator.seed()
+        if seeds is None:
+            generator: torch.Generator | list[torch.Generator] = _generator(seed)
         else:
-            generator.manual_seed(int(seed))
+            # One generator per observation, shared by its n rows (diffusers draws per row, in order).
+            generator = [g for s in seeds for g in [_generator(s)] * n]
         actions = self._denoise(state, task_ids, generator)
         out = self.normalizer.action.unnormalize(actions).clamp_(-1.0, 1.0)
         return out.cpu().numpy().astype(np.float32, copy=False).reshape(m, n, self.horizon, self.action_dim)
 
     @torch.inference_mode()
-    def _denoise(self, state: torch.Tensor, task_ids: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    def _denoise(self, state: torch.Tensor, task_ids: torch.Tensor,
+                 generator: torch.Generator | list[torch.Generator]) -> torch.Tensor:
         b = state.shape[0]
-        # Noise is drawn on the CPU generator so a seed gives the same initial noise on any device.
-        x = torch.randn((b, self.horizon, self.action_dim), generator=generator, dtype=torch.float32)
+        # Noise is drawn on CPU generators so a seed gives the same initial noise on any device.
+        x = randn_tensor((b, self.horizon, self.action_dim), generator=generator, dtype=torch.float32)
         x = x.to(self.device)
         cond = self.net.global_cond(state, task_ids)  # constant across steps: computed once
         for t in self.scheduler.timesteps:

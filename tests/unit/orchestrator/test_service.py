@@ -168,3 +168,32 @@ def test_draining_refuses_new_work_and_waits_for_in_flight_steps():
         assert isinstance((await task).result.actions, np.ndarray)
 
     run(main())
+
+
+class _SeedPolicy(ScalarPolicy):
+    def __init__(self):
+        super().__init__()
+        self.seeds = []
+
+    def sample(self, obs, n, seed=None):
+        self.seeds.append(seed)
+        return super().sample(obs, n)
+
+
+def test_the_session_seed_makes_each_steps_policy_seed():
+    pol = _SeedPolicy()
+    svc = service(policy=pol)
+
+    async def session(seed, steps):
+        sid = (await svc.open_session({"task": "push", "seed": seed, "deadline_s": 2.0})).session_id
+        for q in range(steps):
+            await svc.step(sid, observation(q))
+        await svc.end_session(sid, "unknown")
+
+    run(session(11, 3))
+    run(session(11, 2))
+    run(session(12, 1))
+    a, b, c = pol.seeds[:3], pol.seeds[3:5], pol.seeds[5:]
+    assert all(isinstance(x, int) for x in pol.seeds) and len(set(a)) == 3  # distinct per step
+    assert b == a[:2]  # same session seed and seq: same policy seed (reproducible sessions)
+    assert c[0] != a[0]

@@ -193,3 +193,23 @@ def test_indexed_critic_gets_each_frame_once_and_opaque_frames_pass_through():
     # A plain critic cannot take an opaque reference: the step falls back instead of crashing.
     res = run(Steerer(ScalarPolicy(), RefWM(), ValueCritic(), StepOptions(num_samples=30)).step(OBS))
     assert res.fallback and res.fallback_reason == "world_model_error"
+
+
+class SeedRecordingPolicy(ScalarPolicy):
+    def __init__(self):
+        super().__init__()
+        self.seeds = []
+
+    def sample(self, obs, n, seed=None):
+        self.seeds.append(seed)
+        return super().sample(obs, n)
+
+
+def test_a_step_seed_reaches_policies_that_take_one():
+    pol = SeedRecordingPolicy()
+    st = Steerer(pol, EncodeWorldModel(), ValueCritic(), StepOptions(num_samples=8, num_candidates=3))
+    run(st.step(OBS, st.options.with_(seed=42)))
+    run(st.step(OBS))
+    assert pol.seeds == [42, None]
+    plain = Steerer(ScalarPolicy(), EncodeWorldModel(), ValueCritic(), StepOptions(num_samples=8, num_candidates=3))
+    assert not run(plain.step(OBS, plain.options.with_(seed=42))).fallback  # a policy without seed= is fine

@@ -134,3 +134,16 @@ def test_samplers_share_the_training_betas():
     assert p.train_scheduler.config.num_train_timesteps == 100
     assert p.train_scheduler.config.beta_schedule == "squaredcos_cap_v2"
     assert p.train_scheduler.config.clip_sample and p.train_scheduler.config.prediction_type == "epsilon"
+
+
+def test_per_observation_seeds_do_not_depend_on_the_batch(policy):
+    a, b, c = _obs(seed=0), _obs("drawer-open-v3", seed=1), _obs(seed=2)
+    both = policy.sample_many([a, b, c], 6, seeds=[5, 7, None])
+    alone = policy.sample_many([b], 6, seeds=[7])[0]
+    np.testing.assert_allclose(both[1], alone, atol=1e-5)  # batched forward rounding only
+    swapped = policy.sample_many([b, a], 6, seeds=[7, 5])
+    np.testing.assert_allclose(swapped[1], both[0], atol=1e-5)
+    assert not np.allclose(policy.sample_many([a], 6, seeds=[6])[0], both[0])
+    assert len({tuple(np.round(x[0], 4)) for x in both[0]}) == 6  # one stream, n distinct draws
+    with pytest.raises(ValueError, match="seeds: 1 given for 2"):
+        policy.sample_many([a, b], 2, seeds=[1])
