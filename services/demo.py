@@ -108,13 +108,13 @@ class ServerProcess:
 def summarise(base: list[Any], steered: list[Any], tasks: list[str]) -> dict[str, Any]:
     import numpy as np
 
-    from services.sim.runner import success_table
+    from services.sim.runner import finite_or_none, success_table
 
     bt, stt = success_table(base), success_table(steered)
     out: dict[str, Any] = {"tasks": {}, "mean": {}}
     for t in tasks:
         out["tasks"][t] = {"base_success": bt[t]["success"], "steered_success": stt[t]["success"],
-                           "base_se": _finite(bt[t]["se"]), "steered_se": _finite(stt[t]["se"]),
+                           "base_se": finite_or_none(bt[t]["se"]), "steered_se": finite_or_none(stt[t]["se"]),
                            "episodes": stt[t]["episodes"]}
     n = len(tasks)
     b = sum(out["tasks"][t]["base_success"] for t in tasks) / n
@@ -141,9 +141,6 @@ def _pct(x: Any, q: float) -> float | None:
 
     return round(float(np.percentile(x, q)), 1) if len(x) else None
 
-
-def _finite(x: float) -> float | None:
-    return x if x == x and abs(x) != float("inf") else None
 
 
 def plot(result: dict[str, Any], latencies: list[float], out_dir: Path) -> None:

@@ -8,7 +8,6 @@ calls (what scripts wait for). See docs/serving.md for the two modes.
 from __future__ import annotations
 
 import argparse
-import asyncio
 import os
 import sys
 from typing import Any
@@ -52,7 +51,7 @@ def run(args: argparse.Namespace, settings: Any) -> int:
         import torch
 
         torch.set_num_threads(args.torch_threads)
-    from services.stack import Stack, run_stack
+    from services.stack import Stack, serve_forever
 
     try:
         if args.mode == "ray":
@@ -73,13 +72,4 @@ def run(args: argparse.Namespace, settings: Any) -> int:
         print(f"robocritic serve: cannot load the models: {exc}", file=sys.stderr)
         return 2
 
-    def ready(s: Any) -> None:
-        print(f"robocritic serve: ready grpc={settings.orchestrator.host}:{s.grpc_port} "
-              f"http={settings.http.host}:{settings.http.port}", flush=True)
-
-    try:
-        asyncio.run(run_stack(stack, on_ready=ready))
-    except OSError as exc:
-        print(f"robocritic serve: {exc}", file=sys.stderr)
-        return 1
-    return 0
+    return serve_forever(stack, "robocritic serve")

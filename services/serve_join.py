@@ -16,7 +16,6 @@ Prints the same ready line as ``robocritic serve``.
 from __future__ import annotations
 
 import argparse
-import asyncio
 import logging
 import os
 import sys
@@ -72,7 +71,7 @@ def join_steerer(settings: Any, *, app_name: str | None = None, timeout_s: float
 
 def main(argv: Sequence[str] | None = None) -> int:
     from services.common.settings import load_settings
-    from services.stack import Stack, run_stack
+    from services.stack import Stack, serve_forever
 
     p = argparse.ArgumentParser(prog="python -m services.serve_join", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -98,20 +97,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (TimeoutError, RuntimeError, ConnectionError) as exc:
         print(f"serve_join: {exc}", file=sys.stderr)
         return 1
-    # "embedded" Stack mode over the handles: its stop() drains gRPC but, unlike mode "ray", never calls
-    # serve.shutdown(); REST stays with the cluster's Serve proxy (rest=False).
-    stack = Stack(settings, "embedded", steerer=steerer, rest=False)
-
-    def ready(s: Any) -> None:
-        print(f"robocritic serve: ready grpc={settings.orchestrator.host}:{s.grpc_port} "
-              f"http={settings.http.host}:{settings.http.port}", flush=True)
-
-    try:
-        asyncio.run(run_stack(stack, on_ready=ready))
-    except OSError as exc:
-        print(f"serve_join: {exc}", file=sys.stderr)
-        return 1
-    return 0
+    # The app belongs to the cluster: this process only orchestrates, never shuts Serve down, and leaves
+    # REST to the cluster's Serve proxy.
+    return serve_forever(Stack(settings, "join", steerer=steerer, rest=False), "serve_join")
 
 
 if __name__ == "__main__":

@@ -21,6 +21,7 @@ import asyncio
 import contextlib
 import logging
 import signal
+import sys
 from typing import Any
 
 from services.orchestrator.server import OrchestratorServer, build_server
@@ -150,3 +151,20 @@ async def run_stack(stack: Stack, on_ready: Any = None) -> None:
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.remove_signal_handler(sig)
         await stack.stop()
+
+
+def serve_forever(stack: Stack, prog: str) -> int:
+    """Run ``stack`` until a signal, printing the ready line scripts wait for
+    (``robocritic serve: ready grpc=HOST:PORT http=HOST:PORT``); 1 with a message when a port cannot be bound."""
+    settings = stack.settings
+
+    def ready(s: Stack) -> None:
+        print(f"robocritic serve: ready grpc={settings.orchestrator.host}:{s.grpc_port} "
+              f"http={settings.http.host}:{settings.http.port}", flush=True)
+
+    try:
+        asyncio.run(run_stack(stack, on_ready=ready))
+    except OSError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 1
+    return 0

@@ -237,36 +237,21 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                          "here (e.g. bench/results/critic_eval.json) and its interval plot beside it")
 
 
-def _named(items: Sequence[str]) -> dict[str, str]:
-    out: dict[str, str] = {}
-    for i, item in enumerate(items):
-        name, sep, path = item.partition("=")
-        if not sep:
-            name, path = ("full" if i == 0 else f"critic{i + 1}"), item
-        if not name or not path or name in out:
-            raise ValueError(f"--critic: expected [NAME=]CKPT with distinct names, got {item!r}")
-        out[name] = path
-    return out
-
-
 def run(args: argparse.Namespace, settings: Any = None) -> int:
     import shlex
     import sys
 
     from services.critic.compact import CompactCritic
     from services.critic.compact_train import SPLIT_FILE
+    from services.critic.named import parse_named
     from services.critic.splits import ICSplit, PairConfig, build_critic_data
     from services.sim.dataset import EpisodeStore
 
     try:
-        named = _named(args.critic)
+        named = parse_named(args.critic)
     except ValueError as exc:
         print(f"critic eval: {exc}", file=sys.stderr)
         return 2
-    for name, path in named.items():
-        if not (Path(path) / "config.json").is_file():
-            print(f"critic eval: --critic {name}: no checkpoint at {path}", file=sys.stderr)
-            return 2
     store = EpisodeStore(args.episodes)
     critics = {name: CompactCritic.load(path) for name, path in named.items()}
     first_name, first = next(iter(critics.items()))

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from services.common.callables import takes_keyword
 from services.common.types import Observation
 from services.critic.interface import Critic
 from services.orchestrator.selection import (
@@ -112,14 +113,6 @@ def _check_frames(frames: Any, k: int, opaque_ok: bool) -> Any:
     return f
 
 
-def _takes_seed(fn: Callable[..., Any]) -> bool:
-    try:
-        params = inspect.signature(fn).parameters
-    except (TypeError, ValueError):
-        return False
-    return "seed" in params or any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
-
-
 class Steerer:
     def __init__(
         self,
@@ -133,6 +126,7 @@ class Steerer:
         self.options = options or StepOptions()
         self._clock = clock
         self._executors: dict[str, ThreadPoolExecutor] = {}
+        self._policy_takes_seed = takes_keyword(getattr(policy, "sample", None), "seed")
 
     async def step(self, obs: Observation, options: StepOptions | None = None) -> StepResult:
         opt = options or self.options
@@ -171,7 +165,7 @@ class Steerer:
                       seed: int | None = None) -> np.ndarray:
         t = self._clock()
         fn: Callable[..., Any] = self.policy.sample
-        if seed is not None and _takes_seed(fn):
+        if seed is not None and self._policy_takes_seed:
             fn = functools.partial(fn, seed=int(seed))
         try:
             out = await asyncio.wait_for(self._call("policy", fn, obs, n), timeout=max(0.0, deadline - t))

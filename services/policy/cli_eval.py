@@ -30,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def evaluate(settings: Any, tasks: list[str], ics: range, seeds: int, oracle_ics: range, oracle_seeds: int,
              workers: int) -> dict[str, Any]:
     from services.sim.protocol import DEFAULT_MAX_STEPS, max_steps_per_task
-    from services.sim.runner import RunSpec, jobs_for, run_jobs, success_table
+    from services.sim.runner import RunSpec, finite_or_none, jobs_for, run_jobs, success_table
 
     st = settings.steering
     options = {"num_samples": st.num_samples, "num_candidates": st.num_candidates,
@@ -50,8 +50,8 @@ def evaluate(settings: Any, tasks: list[str], ics: range, seeds: int, oracle_ics
     out: dict[str, Any] = {"tasks": {}, "mean": {}}
     for t in tasks:
         out["tasks"][t] = {
-            "base_success": bt[t]["success"], "base_se": _finite(bt[t]["se"]), "oracle_success": ot[t]["success"],
-            "oracle_se": _finite(ot[t]["se"]), "episodes": bt[t]["episodes"], "oracle_episodes": ot[t]["episodes"],
+            "base_success": bt[t]["success"], "base_se": finite_or_none(bt[t]["se"]), "oracle_success": ot[t]["success"],
+            "oracle_se": finite_or_none(ot[t]["se"]), "episodes": bt[t]["episodes"], "oracle_episodes": ot[t]["episodes"],
             "max_steps": max_steps.get(t, DEFAULT_MAX_STEPS),
         }
     n = len(tasks)
@@ -68,10 +68,6 @@ def evaluate(settings: Any, tasks: list[str], ics: range, seeds: int, oracle_ics
     out["wall_s"] = {"base": round(t_base, 1), "oracle": round(t_oracle, 1)}
     return out
 
-
-def _finite(x: float) -> float | None:
-    # One seed has no spread: write null, not NaN (which is not JSON).
-    return x if x == x and abs(x) != float("inf") else None
 
 
 def plot(result: dict[str, Any], path: Path) -> None:

@@ -25,6 +25,7 @@ import numpy as np
 from ray import serve
 from ray.serve import metrics
 
+from services.common.callables import takes_keyword
 from services.common.replicas import replica_options, torch_device
 from services.common.settings import PolicySettings
 from services.common.types import Observation
@@ -37,13 +38,6 @@ def deployment_options(settings: PolicySettings) -> dict[str, Any]:
     """``max_ongoing_requests`` leaves room for one full batch running and the next one filling (Serve's
     default of 5 would cap batches at 5)."""
     return replica_options(settings, 2 * settings.max_batch_size)
-
-
-def _takes(fn: Callable[..., Any], name: str) -> bool:
-    try:
-        return name in inspect.signature(fn).parameters
-    except (TypeError, ValueError):
-        return False
 
 
 def _backend_kwargs(settings: PolicySettings) -> dict[str, Any]:
@@ -60,6 +54,9 @@ class PolicyDeployment:
         self._policy = self._thread.submit(
             make_policy, settings.backend, settings.path, **_backend_kwargs(settings)
         ).result()
+        many = getattr(self._policy, "sample_many", None)
+        self._many_takes_seeds = many is not None and takes_keyword(many, "seeds")
+        self._sample_takes_seed = takes_keyword(self._policy.sample, "seed")
         self._sample_batch.set_max_batch_size(settings.max_batch_size)
         self._sample_batch.set_batch_wait_timeout_s(settings.batch_wait_timeout_s)
         self._batch_sizes: Counter[int] = Counter()
@@ -115,13 +112,13 @@ class PolicyDeployment:
         many = getattr(self._policy, "sample_many", None)
         seeded = any(s is not None for s in seeds)
         if many is not None:
-            if seeded and _takes(many, "seeds"):
+            if seeded and self._many_takes_seeds:
                 out = await self._call(functools.partial(many, seeds=seeds), observations, n)
             else:
                 out = await self._call(many, observations, n)
             return list(np.asarray(out, dtype=np.float32))
         one = self._policy.sample
-        if seeded and _takes(one, "seed"):
+        if seeded and self._sample_takes_seed:
             return [np.asarray(await self._call(functools.partial(one, seed=s), o, n), dtype=np.float32)
                     for o, s in zip(observations, seeds, strict=True)]
         return [np.asarray(await self._call(one, o, n), dtype=np.float32) for o in observations]

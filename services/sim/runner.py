@@ -123,22 +123,12 @@ def _init_writer(spec: RunSpec) -> None:
         _W["writer"] = EpisodeWriter(spec.record_dir)
 
 
-def _env(task: str, ic: int):
+def _env(task: str, ic: int, pool: str = "envs"):
+    """This worker's env for ``task``, reset to ``ic``. The branch selector drives its own pool: its env
+    must not be the episode's env."""
     from services.sim.env import SimEnv
 
-    envs = _W["envs"]
-    spec: RunSpec = _W["spec"]
-    if task not in envs:
-        envs[task] = SimEnv(task, ic, camera=spec.camera, size=spec.size)
-    else:
-        envs[task].set_initial_condition(ic)
-    return envs[task]
-
-
-def _branch_env(task: str, ic: int):
-    from services.sim.env import SimEnv
-
-    envs = _W.setdefault("branch_envs", {})
+    envs = _W.setdefault(pool, {})
     spec: RunSpec = _W["spec"]
     if task not in envs:
         envs[task] = SimEnv(task, ic, camera=spec.camera, size=spec.size)
@@ -158,7 +148,7 @@ def _selector(job: Job):
     if spec.selector == "branch":
         from services.sim.branches import BranchSelector
 
-        return BranchSelector(_W["policy"], _branch_env(job.task, job.ic), _W["options"], seed=job.seed, ic=job.ic)
+        return BranchSelector(_W["policy"], _env(job.task, job.ic, "branch_envs"), _W["options"], seed=job.seed, ic=job.ic)
     if spec.selector == "remote":
         from services.sim.remote import RemoteSelector
 
@@ -279,6 +269,11 @@ def success_table(results: Sequence[EpisodeResult]) -> dict[str, dict[str, float
         se = float(np.std(per_seed, ddof=1) / np.sqrt(len(per_seed))) if len(per_seed) > 1 else float("nan")
         out[task] = {"success": float(np.mean([r.success for r in rs])), "se": se, "episodes": len(rs)}
     return out
+
+
+def finite_or_none(x: float) -> float | None:
+    """For JSON reports: one seed has no spread (``success_table``'s se is NaN), which is written null."""
+    return x if x == x and abs(x) != float("inf") else None
 
 
 def to_dicts(results: Sequence[EpisodeResult]) -> list[dict[str, Any]]:

@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from services.critic.named import parse_named
 from services.sim.tasks import DEFAULT_TASKS, EVAL_ICS
 
 
@@ -36,19 +37,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _critics(args: argparse.Namespace, settings: Any) -> dict[str, str]:
-    if args.critic:
-        out = {}
-        for item in args.critic:
-            name, sep, path = item.partition("=")
-            if not sep or not name or not path:
-                raise ValueError(f"--critic: expected NAME=PATH, got {item!r}")
-            out[name] = path
-        return out
-    out = {"full": settings.critic.path}
-    for name, path in (("success_only", "data/critic_success_only"), ("branch", "data/critic_branch")):
-        if (Path(path) / "config.json").is_file():
-            out[name] = path
-    return out
+    items = list(args.critic) or [f"full={settings.critic.path}"] + [
+        f"{name}={path}" for name, path in (("success_only", "data/critic_success_only"), ("branch", "data/critic_branch"))
+        if (Path(path) / "config.json").is_file()]
+    return parse_named(items)
 
 
 def diagnostics(results: list[Any], k: int) -> dict[str, Any]:
@@ -69,7 +61,7 @@ def diagnostics(results: list[Any], k: int) -> dict[str, Any]:
 def evaluate(settings: Any, tasks: list[str], ics: range, seeds: int, critics: dict[str, str], oracle: bool,
              workers: int) -> dict[str, Any]:
     from services.sim.protocol import DEFAULT_MAX_STEPS, max_steps_per_task
-    from services.sim.runner import RunSpec, jobs_for, run_jobs, success_table
+    from services.sim.runner import RunSpec, finite_or_none, jobs_for, run_jobs, success_table
 
     st = settings.steering
     options = {"num_samples": st.num_samples, "num_candidates": st.num_candidates,
@@ -95,7 +87,7 @@ def evaluate(settings: Any, tasks: list[str], ics: range, seeds: int, critics: d
     out: dict[str, Any] = {"tasks": {}, "mean": {}}
     for t in tasks:
         row: dict[str, Any] = {name: tables[name][t]["success"] for name in runs}
-        row.update({f"{name}_se": _finite(tables[name][t]["se"]) for name in runs})
+        row.update({f"{name}_se": finite_or_none(tables[name][t]["se"]) for name in runs})
         row["episodes"] = tables["base"][t]["episodes"]
         out["tasks"][t] = row
     out["mean"] = {name: sum(tables[name][t]["success"] for t in tasks) / len(tasks) for name in runs}
@@ -111,9 +103,6 @@ def evaluate(settings: Any, tasks: list[str], ics: range, seeds: int, critics: d
     out["wall_s"] = wall
     return out
 
-
-def _finite(x: float) -> float | None:
-    return x if x == x and abs(x) != float("inf") else None
 
 
 def plot(result: dict[str, Any], path: Path) -> None:
@@ -164,10 +153,6 @@ def run(args: argparse.Namespace, settings: Any) -> int:
     except ValueError as exc:
         print(f"robocritic eval steering: {exc}", file=sys.stderr)
         return 2
-    for name, path in critics.items():
-        if not (Path(path) / "config.json").is_file():
-            print(f"robocritic eval steering: --critic {name}: no checkpoint at {path}", file=sys.stderr)
-            return 2
     ics = range(*args.ics)
     if len(ics) < 1 or args.seeds < 1:
         print("robocritic eval steering: --ics must be a non-empty range and --seeds >= 1", file=sys.stderr)

@@ -39,6 +39,18 @@ class ScalarPolicy:
         return self._draw(n)
 
 
+class SeedRecordingPolicy(ScalarPolicy):
+    """Takes ``seed=`` and records what each call got."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.seeds: list[int | None] = []
+
+    def sample(self, obs, n, seed=None):
+        self.seeds.append(seed)
+        return super().sample(obs, n)
+
+
 class AsyncScalarPolicy(ScalarPolicy):
     """Async variant: concurrent steps overlap (a sync model serialises on its worker thread)."""
 

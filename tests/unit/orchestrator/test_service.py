@@ -19,6 +19,7 @@ from tests.unit.orchestrator.fakes import (
     AsyncScalarPolicy,
     EncodeWorldModel,
     ScalarPolicy,
+    SeedRecordingPolicy,
     ValueCritic,
     observation,
     settings,
@@ -170,18 +171,8 @@ def test_draining_refuses_new_work_and_waits_for_in_flight_steps():
     run(main())
 
 
-class _SeedPolicy(ScalarPolicy):
-    def __init__(self):
-        super().__init__()
-        self.seeds = []
-
-    def sample(self, obs, n, seed=None):
-        self.seeds.append(seed)
-        return super().sample(obs, n)
-
-
 def test_the_session_seed_makes_each_steps_policy_seed():
-    pol = _SeedPolicy()
+    pol = SeedRecordingPolicy()
     svc = service(policy=pol)
 
     async def session(seed, steps):

@@ -6,6 +6,7 @@ import pytest
 
 from services.common.types import Observation
 from services.orchestrator.steerer import Steerer, StepFailed, StepOptions
+from tests.unit.orchestrator.fakes import SeedRecordingPolicy
 
 H, D, K = 8, 4, 5
 
@@ -193,16 +194,6 @@ def test_indexed_critic_gets_each_frame_once_and_opaque_frames_pass_through():
     # A plain critic cannot take an opaque reference: the step falls back instead of crashing.
     res = run(Steerer(ScalarPolicy(), RefWM(), ValueCritic(), StepOptions(num_samples=30)).step(OBS))
     assert res.fallback and res.fallback_reason == "world_model_error"
-
-
-class SeedRecordingPolicy(ScalarPolicy):
-    def __init__(self):
-        super().__init__()
-        self.seeds = []
-
-    def sample(self, obs, n, seed=None):
-        self.seeds.append(seed)
-        return super().sample(obs, n)
 
 
 def test_a_step_seed_reaches_policies_that_take_one():
