@@ -81,8 +81,14 @@ def _pcts(x: list[float]) -> dict[str, float]:
             "mean": round(float(a.mean()), 2)}
 
 
+STAGES = ("policy", "world_model", "critic")
+
+
 def measure(stack: Any, obs: Any, steps: int, warmup: int, model_ms: Any) -> dict[str, Any]:
-    """Steps through the orchestrator; ``model_ms(chunk)`` says how much of a step was model compute."""
+    """Steps through the orchestrator; ``model_ms(chunk)`` says how much of each stage was model compute
+    (``{stage: ms}``). Per stage, what the steering core waited minus that compute is the stage's share of
+    the overhead (handle routing, transfers, queueing); ``outside_stages`` is the rest (decode, FPS,
+    tournament, sessions, gRPC)."""
     from services.orchestrator.client import RobotClient
 
     lt = LoopThread()
@@ -91,17 +97,23 @@ def measure(stack: Any, obs: Any, steps: int, warmup: int, model_ms: Any) -> dic
         client = RobotClient(f"127.0.0.1:{stack.grpc_port}")
         client.open_session(task=TASK)
         wall, inside, server = [], [], []
+        per_stage: dict[str, list[float]] = {name: [] for name in (*STAGES, "outside_stages")}
         for i in range(warmup + steps):
             t0 = time.perf_counter()
             chunk = client.step(obs, timeout=60.0)
             w = (time.perf_counter() - t0) * 1e3
             if chunk.fallback:
                 raise RuntimeError(f"step fell back ({chunk.fallback_reason}): {chunk.fallback_detail}")
-            m = model_ms(chunk)
+            stage_ms = model_ms(chunk)
+            m = sum(stage_ms.values())
             if i >= warmup:
+                t = chunk.timings_ms
                 wall.append(w)
                 inside.append(m)
-                server.append(chunk.timings_ms["total"])
+                server.append(t["total"])
+                for name in STAGES:
+                    per_stage[name].append(t[name] - stage_ms[name])
+                per_stage["outside_stages"].append(w - sum(t[name] for name in STAGES))
             print(f"  step {i:3d}: {w:7.1f} ms at the robot, {m:7.1f} ms in the models", file=sys.stderr)
         client.end_session("unknown")
         client.close()
@@ -110,17 +122,32 @@ def measure(stack: Any, obs: Any, steps: int, warmup: int, model_ms: Any) -> dic
         lt.close()
     over = [w - m for w, m in zip(wall, inside, strict=True)]
     return {"overhead_ms": _pcts(over), "step_ms": _pcts(wall), "model_ms": _pcts(inside),
-            "server_total_ms": _pcts(server), "steps": steps}
+            "server_total_ms": _pcts(server), "overhead_by_stage_ms": {k: _pcts(v) for k, v in per_stage.items()},
+            "steps": steps}
 
 
 def in_process(settings: Any, obs: Any, steps: int, warmup: int) -> dict[str, Any]:
     from services.stack import Stack
 
-    def model_ms(chunk: Any) -> float:
-        t = chunk.timings_ms
-        return t["policy"] + t["world_model"] + t["critic"]
+    def model_ms(chunk: Any) -> dict[str, float]:
+        return {name: chunk.timings_ms[name] for name in STAGES}
 
     return measure(Stack(settings, "embedded", rest=False), obs, steps, warmup, model_ms)
+
+
+def _replica_compute(handles: Any, lt: LoopThread) -> Any:
+    policy, wm, critic = handles
+
+    def model_ms(chunk: Any) -> dict[str, float]:
+        async def last() -> dict[str, float]:
+            p, w, c = await asyncio.gather(policy.handle.stats.remote(), wm.handle.stats.remote(),
+                                           critic.handle.stats.remote())
+            return {"policy": p["recent_sample_ms"][-1], "world_model": w["recent_predict_ms"][-1],
+                    "critic": c["recent_compare_ms"][-1]}
+
+        return lt.run(last())
+
+    return model_ms
 
 
 def through_serve(settings: Any, obs: Any, steps: int, warmup: int) -> dict[str, Any]:
@@ -133,19 +160,10 @@ def through_serve(settings: Any, obs: Any, steps: int, warmup: int) -> dict[str,
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
         steerer = ray_steerer(settings)
-        policy, wm, critic = app_handles()
         lt = LoopThread()
-
-        def model_ms(chunk: Any) -> float:
-            async def last() -> float:
-                p, w, c = await asyncio.gather(policy.handle.stats.remote(), wm.handle.stats.remote(),
-                                               critic.handle.stats.remote())
-                return p["recent_sample_ms"][-1] + w["recent_predict_ms"][-1] + c["recent_compare_ms"][-1]
-
-            return lt.run(last())
-
         try:
-            return measure(Stack(settings, "ray", steerer=steerer, rest=False), obs, steps, warmup, model_ms)
+            return measure(Stack(settings, "ray", steerer=steerer, rest=False), obs, steps, warmup,
+                           _replica_compute(app_handles(), lt))
         finally:
             lt.close()
     finally:
@@ -179,7 +197,8 @@ def main() -> int:
         if name in result:
             r = result[name]
             print(f"{name:10s}: overhead p50 {r['overhead_ms']['p50']} ms, p95 {r['overhead_ms']['p95']} ms "
-                  f"(step p50 {r['step_ms']['p50']} ms, models p50 {r['model_ms']['p50']} ms)")
+                  f"(step p50 {r['step_ms']['p50']} ms, models p50 {r['model_ms']['p50']} ms); by stage p50 "
+                  + ", ".join(f"{k} {v['p50']}" for k, v in r["overhead_by_stage_ms"].items()))
     print(f"wrote {args.out}", file=sys.stderr)
     return 0
 
