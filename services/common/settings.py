@@ -35,6 +35,9 @@ class SteeringSettings(_Section):
     deadline_s: float = Field(25.0, gt=0)
     # Time kept back from the deadline to encode and send the reply.
     deadline_margin_s: float = Field(0.05, ge=0)
+    # Tell world models the time a step has left (minus the critic's recent share), so one that cannot
+    # make it refuses at once (fallback "world_model_shed") instead of answering after the deadline.
+    shed: bool = True
 
 
 class PolicySettings(_Section):

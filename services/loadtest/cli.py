@@ -322,7 +322,8 @@ def run(args: argparse.Namespace, settings: Any) -> int:
                 pt = res.summary(scale, budget, args.max_fallback)
                 points.append(pt)
                 print(f"  robots {r:3d}: p50 {pt['p50_s']} p95 {pt['p95_s']} p99 {pt['p99_s']} s, fallback "
-                      f"{pt['fallback_rate']}, util {pt['utilisation']}, {pt['throughput_steps_per_s']} steps/s, "
+                      f"{pt['fallback_rate']}, util {pt['utilisation']}, {pt['throughput_steps_per_s']} steps/s "
+                      f"({pt['steered_steps_per_s']} steered), "
                       f"{pt['steps']} steps, failed {pt['failed']} {pt['errors'] or ''} "
                       f"{'PASS' if pt['passed'] else 'FAIL'}", flush=True)
                 for e in res.setup_errors[:3]:
@@ -344,7 +345,7 @@ def run(args: argparse.Namespace, settings: Any) -> int:
         "ideal": ideal,
         "cost_model": cost.with_(time_scale=scale, stats_file="").to_dict(),
         "time_scale": scale,
-        "steering": {"num_samples": n, "num_candidates": k},
+        "steering": {"num_samples": n, "num_candidates": k, "shed": bool(settings.steering.shed)},
         "targets": {"max_fallback": args.max_fallback, "failed": 0, "p99_s_at_most": budget},
         "window": {"warmup_model_s": warmup, "duration_model_s": args.duration},
         "stack": "external " + target if args.target else "own (embedded, loopback), server exit "

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import heapq
 import json
 import os
 import time
@@ -32,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from services.common.deadlines import WouldMissDeadline
 from services.loadtest.costmodel import CostModel
 
 BACKEND = "latency"
@@ -60,6 +62,10 @@ class SlotPool:
     @property
     def queued(self) -> int:
         return len(self._waiters)
+
+    def queued_demand(self) -> list[int]:
+        """Slots asked for by each waiting request, in queue order."""
+        return [n for n, fut in self._waiters if not fut.done()]
 
     async def acquire(self, n: int) -> None:
         if not 1 <= n <= self.slots:
@@ -192,15 +198,18 @@ class LatencyWorldModel:
     """``predict(obs, candidates [K, H, D])`` -> uint8 ``[K, s, s, 3]`` once all K videos have run on the
     slot pool (frame k is filled with the value k, so a test can tell the candidates apart)."""
 
-    def __init__(self, cost: CostModel) -> None:
-        self.cost = cost
+    def __init__(self, cost: CostModel, shed: bool = True) -> None:
+        self.cost, self.shed = cost, shed
         self.pool = SlotPool(cost.gpus)
-        self.videos = self.cancelled = self.steps = 0
+        self.videos = self.cancelled = self.steps = self.refused = 0
+        self._ends: dict[int, float] = {}  # running video -> when it ends (monotonic, real seconds)
         self._writer: asyncio.Task[None] | None = None
 
     async def _video(self) -> None:
         g = self.cost.gpus_per_video
         await self.pool.acquire(g)
+        key = id(asyncio.current_task())
+        self._ends[key] = time.monotonic() + self.cost.video_s * self.cost.time_scale
         try:
             await _sleep(self.cost.video_s, self.cost.time_scale)
             self.videos += 1
@@ -208,15 +217,36 @@ class LatencyWorldModel:
             self.cancelled += 1
             raise
         finally:
+            self._ends.pop(key, None)
             self.pool.release(g)
 
-    async def predict(self, obs: Any, candidates: np.ndarray) -> np.ndarray:
+    def projected_s(self, k: int) -> float:
+        """Real seconds until ``k`` videos submitted now would all be done, first come first served behind
+        the running and queued ones (a video holds ``gpus_per_video`` slots; slots counted in those units)."""
+        g, now, dur = self.cost.gpus_per_video, time.monotonic(), self.cost.video_s * self.cost.time_scale
+        units = self.pool.slots // g
+        free_at = sorted(self._ends.values())[:units]
+        free_at = sorted([now] * (units - len(free_at)) + free_at)
+        done = now
+        for _ in range(len(self.pool.queued_demand()) + k):
+            start = max(heapq.heappop(free_at), now)
+            done = start + dur
+            heapq.heappush(free_at, done)
+        return done - now
+
+    async def predict(self, obs: Any, candidates: np.ndarray, deadline_s: float | None = None) -> np.ndarray:
         c = np.asarray(candidates)
         if c.ndim != 3 or c.shape[0] < 1:
             raise ValueError(f"candidates must be [K, H, D] with K >= 1, got {c.shape}")
         if self.cost.stats_file and (self._writer is None or self._writer.done()):
             self._writer = asyncio.get_running_loop().create_task(self._write_stats())
         k = c.shape[0]
+        if self.shed and deadline_s is not None:
+            need = self.projected_s(k)
+            if need > deadline_s:
+                self.refused += 1
+                raise WouldMissDeadline(f"{k} videos would take {need / self.cost.time_scale:.1f} model s behind "
+                                        f"the queue; {deadline_s / self.cost.time_scale:.1f} model s left")
         tasks = [asyncio.ensure_future(self._video()) for _ in range(k)]
         try:
             await asyncio.gather(*tasks)
@@ -231,7 +261,7 @@ class LatencyWorldModel:
     def stats(self) -> dict[str, Any]:
         return {"t": time.monotonic(), "slots": self.pool.slots, "busy_slot_s": self.pool.busy_slot_seconds(),
                 "free": self.pool.free, "queued_videos": self.pool.queued, "videos": self.videos,
-                "cancelled_videos": self.cancelled, "steps": self.steps, "time_scale": self.cost.time_scale}
+                "cancelled_videos": self.cancelled, "steps": self.steps, "refused_steps": self.refused, "time_scale": self.cost.time_scale}
 
     async def _write_stats(self) -> None:
         path = Path(self.cost.stats_file)

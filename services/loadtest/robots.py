@@ -68,6 +68,9 @@ class PointResult:
             "failed_p99_s": round(float(np.percentile(refused, 99)), 3) if refused.size else None,
             "fallback_reasons": dict(Counter(s.reason for s in ok if s.fallback)),
             "throughput_steps_per_s": round(len(ok) / (self.window_s / time_scale), 4) if self.window_s else 0.0,
+            # Goodput: steps the critic chose (not fallbacks) per model second.
+            "steered_steps_per_s": round((len(ok) - fallbacks) / (self.window_s / time_scale), 4)
+            if self.window_s else 0.0,
         }
         out["passed"] = bool(
             ok and out["p99_s"] is not None and out["p99_s"] <= budget_s and out["failed"] == 0

@@ -13,7 +13,7 @@ robocritic_step_stage_seconds               histogram ``stage``: policy, fps, wo
                                                       time inside the step), plan (the steering core),
                                                       queue (waiting for a slot), total (receipt to reply)
 robocritic_steps_total                      counter   ``result``: steered, fallback, base (steering off)
-robocritic_fallbacks_total                  counter   ``reason``: world_model_deadline, critic_error, ...
+robocritic_fallbacks_total                  counter   ``reason``: world_model_deadline, world_model_shed, critic_error, ...
 robocritic_dropped_observations_total       counter   stale streamed observations skipped unplanned
 robocritic_critic_pairs_per_step            histogram pairs one step asked the critic (C(K,2), x2 debias)
 robocritic_critic_vision_encodings_per_step histogram images the critic encoded for one step: K for an

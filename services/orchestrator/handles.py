@@ -63,11 +63,12 @@ class WorldModelHandle:
     def __init__(self, handle: DeploymentHandle, *, by_reference: bool = True) -> None:
         self.handle, self.by_reference = handle, by_reference
 
-    async def predict(self, obs: Observation, candidates: np.ndarray) -> FrameSet | np.ndarray:
+    async def predict(self, obs: Observation, candidates: np.ndarray,
+                      deadline_s: float | None = None) -> FrameSet | np.ndarray:
         cands = np.asarray(candidates)
         if not self.by_reference:
-            return await _result(self.handle.predict.remote(obs, cands))
-        frames: FrameSet = await _result(self.handle.predict_ref.remote(obs, cands))
+            return await _result(self.handle.predict.remote(obs, cands, deadline_s))
+        frames: FrameSet = await _result(self.handle.predict_ref.remote(obs, cands, deadline_s))
         shape = tuple(frames.shape)
         if len(shape) != 4 or shape[0] != len(cands) or shape[3] != 3 or frames.dtype != "uint8":
             raise ValueError(f"world model returned frames of shape {shape} dtype {frames.dtype}")

@@ -341,6 +341,7 @@ class SteeringService:
             debias=opts.debias,
             gripper_dims=tuple(s.gripper_dims),
             gripper_weight=s.gripper_weight,
+            shed=s.shed,
         )
 
     async def step(

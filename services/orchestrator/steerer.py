@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from services.common.callables import takes_keyword
+from services.common.deadlines import WouldMissDeadline
 from services.common.types import Observation
 from services.critic.interface import Critic
 from services.orchestrator.selection import (
@@ -61,6 +62,8 @@ class StepOptions:
     # The policy's sampling seed for this step (a session's seed and the step's seq make it): passed to
     # policies whose ``sample`` takes ``seed=``; None: the policy draws its own noise.
     seed: int | None = None
+    # Pass the step's time left to world models that take ``deadline_s=`` (they may refuse early).
+    shed: bool = True
 
     @classmethod
     def from_settings(cls, s: Any) -> StepOptions:
@@ -73,6 +76,7 @@ class StepOptions:
             debias=s.debias,
             gripper_dims=tuple(s.gripper_dims),
             gripper_weight=s.gripper_weight,
+            shed=s.shed,
         )
 
     def with_(self, **changes: Any) -> StepOptions:
@@ -85,7 +89,7 @@ class StepResult:
     execute_steps: int
     chosen_index: int  # index among the K candidates (0 = the base draw)
     fallback: bool
-    fallback_reason: str  # snake_case code: "<stage>_deadline", "<stage>_error", "no_models"; "" otherwise
+    fallback_reason: str  # snake_case code: "<stage>_deadline", "<stage>_error", "<stage>_shed", "no_models"; "" otherwise
     timings_ms: dict[str, float]
     candidate_indices: np.ndarray | None = None  # [K] indices into the N samples
     candidates: np.ndarray | None = None  # [K, H, D]
@@ -127,6 +131,10 @@ class Steerer:
         self._clock = clock
         self._executors: dict[str, ThreadPoolExecutor] = {}
         self._policy_takes_seed = takes_keyword(getattr(policy, "sample", None), "seed")
+        self._wm_takes_deadline = takes_keyword(getattr(worldmodel, "predict", None), "deadline_s")
+        # What the critic stage has been taking (EWMA, seconds): the world model is told the step's time
+        # left minus this, so a world model that sheds does so with the critic's share kept back.
+        self._critic_s = 0.0
 
     async def step(self, obs: Observation, options: StepOptions | None = None) -> StepResult:
         opt = options or self.options
@@ -150,8 +158,11 @@ class Steerer:
         stage = _Stage()
         try:
             frames, result = await asyncio.wait_for(
-                self._select(obs, cands, opt, stage, timings), timeout=max(0.0, deadline - self._clock())
+                self._select(obs, cands, opt, stage, timings, deadline), timeout=max(0.0, deadline - self._clock())
             )
+        except WouldMissDeadline as exc:
+            return self._finish(t0, timings, cands[0], opt, 0, True, f"{stage.name}_shed",
+                                detail=f"{exc}"[:300], idx=idx, cands=cands)
         except TimeoutError:
             return self._finish(t0, timings, cands[0], opt, 0, True, f"{stage.name}_deadline",
                                 detail=f"{stage.name} did not answer within the step deadline", idx=idx, cands=cands)
@@ -180,12 +191,16 @@ class Steerer:
         return samples
 
     async def _select(
-        self, obs: Observation, cands: np.ndarray, opt: StepOptions, stage: _Stage, timings: dict[str, float]
+        self, obs: Observation, cands: np.ndarray, opt: StepOptions, stage: _Stage, timings: dict[str, float],
+        deadline: float,
     ) -> tuple[np.ndarray, TournamentResult]:
         k = len(cands)
         stage.name = "world_model"
         t = self._clock()
-        frames = await self._call("world_model", self.worldmodel.predict, obs, cands)  # type: ignore[union-attr]
+        predict: Callable[..., Any] = self.worldmodel.predict  # type: ignore[union-attr]
+        if self._wm_takes_deadline and opt.shed:
+            predict = functools.partial(predict, deadline_s=max(0.0, deadline - t - self._critic_s))
+        frames = await self._call("world_model", predict, obs, cands)
         timings["world_model"] = (self._clock() - t) * 1e3
         frames = _check_frames(frames, k, opaque_ok=hasattr(self.critic, "compare_set"))
 
@@ -206,7 +221,9 @@ class Steerer:
                 raise ValueError(f"critic returned {probs.shape[0]} probabilities for {len(a)} pairs")
             swapped = probs[len(i):] if opt.debias else None
             result = tournament(pairwise_from_probs(k, probs[: len(i)], swapped))
-        timings["critic"] = (self._clock() - t) * 1e3
+        critic_s = self._clock() - t
+        self._critic_s = critic_s if self._critic_s == 0.0 else 0.8 * self._critic_s + 0.2 * critic_s
+        timings["critic"] = critic_s * 1e3
         return frames, result
 
     async def _call(self, name: str, fn: Callable[..., Any], *args: Any) -> Any:

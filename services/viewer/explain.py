@@ -14,6 +14,9 @@ REASONS = {
         "the world model did not predict the candidates' terminal frames within the step deadline"
     ),
     "world_model_error": "the world model failed or returned malformed frames",
+    "world_model_shed": (
+        "the world model was too busy to predict the candidates within the step's time left, and said so at once"
+    ),
     "critic_deadline": "the critic did not answer every pairwise comparison within the step deadline",
     "critic_error": "the critic failed or returned malformed probabilities",
     "no_models": "no world model or critic is configured on the server",

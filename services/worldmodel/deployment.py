@@ -10,13 +10,17 @@ small reply, that the world model finished (or failed) and what shape it produce
 
 All model work runs on ONE thread created in ``__init__``, which also builds the backend: a MuJoCo GL
 context belongs to the thread that created it (renders from any other thread come back black, and
-concurrent calls on one env crash the process), and torch state likes one thread too.
+concurrent calls on one env crash the process), and torch state likes one thread too. A backend whose
+``predict`` is ``async def`` (the load test's latency model) runs on the replica's event loop instead:
+its work is awaiting, and concurrent steps must overlap as they would on a GPU pool.
 """
 
 from __future__ import annotations
 
 import asyncio
 import dataclasses
+import functools
+import inspect
 import os
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
@@ -28,6 +32,8 @@ import ray
 from ray import serve
 from ray.serve import metrics
 
+from services.common.callables import takes_keyword
+from services.common.deadlines import WouldMissDeadline
 from services.common.replicas import replica_options
 from services.common.settings import WorldModelSettings
 from services.common.types import Observation
@@ -101,30 +107,50 @@ class WorldModelDeployment:
             register_backend(settings.backend, loader, replace=True)
         self._thread = ThreadPoolExecutor(1, thread_name_prefix="worldmodel")
         self._model = self._thread.submit(make_worldmodel, settings).result()
-        self._requests = 0
+        self._backend_takes_deadline = takes_keyword(getattr(self._model, "predict", None), "deadline_s")
+        self._requests = self._inflight = 0
         self._recent_ms: deque[float] = deque(maxlen=256)
         self._m_latency = metrics.Histogram(
             "robocritic_worldmodel_predict_ms", "world model predict latency per request (ms)",
             boundaries=[5, 10, 25, 50, 100, 250, 500, 1000, 2500, 5000, 10000, 30000],
         )
 
-    async def predict(self, obs: Observation, candidates: np.ndarray) -> np.ndarray:
-        """Terminal frames ``[K, h, w, 3]`` uint8, one per candidate chunk ``[K, H, D]``."""
+    async def predict(self, obs: Observation, candidates: np.ndarray, deadline_s: float | None = None) -> np.ndarray:
+        """Terminal frames ``[K, h, w, 3]`` uint8, one per candidate chunk ``[K, H, D]``. With ``deadline_s``
+        (seconds the caller will wait) a request this replica cannot answer in time is refused at once
+        (:class:`WouldMissDeadline`): by the backend when it takes ``deadline_s`` itself (it knows its own
+        queue), else when the requests ahead on the model thread plus this one, at the recent per-request
+        time, would take longer."""
         if not isinstance(obs, Observation):
             raise TypeError(f"obs must be an Observation, got {type(obs).__name__}")
         cands, obs = _writable(_check_candidates(candidates)), _owned(obs)
+        fn: Any = self._model.predict
+        if deadline_s is not None:
+            if self._backend_takes_deadline:
+                fn = functools.partial(fn, deadline_s=float(deadline_s))
+            elif self._recent_ms:
+                per_request_s = float(np.median(list(self._recent_ms)[-16:])) / 1e3
+                projected = (self._inflight + 1) * per_request_s
+                if projected > deadline_s:
+                    raise WouldMissDeadline(f"world model replica busy: {self._inflight} request(s) ahead, "
+                                            f"~{projected:.2f} s to answer, {deadline_s:.2f} s left")
         loop = asyncio.get_running_loop()
         t0 = loop.time()
-        frames = await loop.run_in_executor(self._thread, self._model.predict, obs, cands)
+        self._inflight += 1
+        try:
+            out = fn(obs, cands) if inspect.iscoroutinefunction(fn) else None
+            frames = await out if out is not None else await loop.run_in_executor(self._thread, fn, obs, cands)
+        finally:
+            self._inflight -= 1
         ms = (loop.time() - t0) * 1e3
         self._m_latency.observe(ms)
         self._recent_ms.append(ms)
         self._requests += 1
         return _check_frames(frames, len(cands))
 
-    async def predict_ref(self, obs: Observation, candidates: np.ndarray) -> FrameSet:
+    async def predict_ref(self, obs: Observation, candidates: np.ndarray, deadline_s: float | None = None) -> FrameSet:
         """Like ``predict``, but the frames stay in the object store; the reply is a small FrameSet."""
-        frames = await self.predict(obs, candidates)
+        frames = await self.predict(obs, candidates, deadline_s)
         return FrameSet(ref=ray.put(frames), shape=tuple(int(d) for d in frames.shape), dtype=str(frames.dtype))
 
     def stats(self) -> dict[str, Any]:

@@ -126,3 +126,26 @@ def test_register_makes_latency_a_backend_of_every_factory(tmp_path):
     assert make_worldmodel(s.worldmodel).pool.slots == 3
     assert isinstance(make_policy("latency", str(path)), latency.LatencyPolicy)
     assert isinstance(make_critic("latency", str(path)), latency.LatencyCritic)
+
+
+@pytest.mark.asyncio
+async def test_a_step_that_cannot_finish_in_time_is_refused_at_once_and_takes_no_slot():
+    from services.common.deadlines import WouldMissDeadline
+
+    cm = _cm(gpus=2)  # a video sleeps 50 ms; 5 videos on 2 slots take 3 waves = 150 ms
+    wm = latency.LatencyWorldModel(cm)
+    assert wm.projected_s(5) == pytest.approx(0.15, abs=0.005)
+    first = asyncio.ensure_future(wm.predict(OBS, np.zeros((5, 8, 4), np.float32), deadline_s=1.0))
+    await asyncio.sleep(0.01)
+    # Behind the first step's 5 videos, 2 more end after 4 waves in all (~190 ms from now).
+    assert 0.17 < wm.projected_s(2) < 0.2
+    t0 = time.monotonic()
+    with pytest.raises(WouldMissDeadline, match="model s left"):
+        await wm.predict(OBS, np.zeros((2, 8, 4), np.float32), deadline_s=0.1)
+    assert time.monotonic() - t0 < 0.01 and wm.refused == 1
+    assert wm.pool.queued == 3  # only the first step's videos: the refused one queued nothing
+    frames = await wm.predict(OBS, np.zeros((2, 8, 4), np.float32), deadline_s=0.5)  # fits: runs
+    assert frames.shape[0] == 2 and (await first).shape[0] == 5
+    assert latency.LatencyWorldModel(cm, shed=False).projected_s(5) > 0  # the projection works unshedding too
+    unshed = latency.LatencyWorldModel(cm, shed=False)
+    assert (await unshed.predict(OBS, np.zeros((5, 8, 4), np.float32), deadline_s=0.001)).shape[0] == 5

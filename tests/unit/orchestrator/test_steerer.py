@@ -204,3 +204,43 @@ def test_a_step_seed_reaches_policies_that_take_one():
     assert pol.seeds == [42, None]
     plain = Steerer(ScalarPolicy(), EncodeWorldModel(), ValueCritic(), StepOptions(num_samples=8, num_candidates=3))
     assert not run(plain.step(OBS, plain.options.with_(seed=42))).fallback  # a policy without seed= is fine
+
+
+class SheddingWorldModel(EncodeWorldModel):
+    """Takes ``deadline_s=``; refuses when told less than ``needs_s``."""
+
+    def __init__(self, needs_s):
+        self.needs_s, self.told = needs_s, []
+
+    async def predict(self, obs, cands, deadline_s=None):
+        from services.common.deadlines import WouldMissDeadline
+
+        self.told.append(deadline_s)
+        if deadline_s is not None and deadline_s < self.needs_s:
+            raise WouldMissDeadline(f"needs {self.needs_s} s, has {deadline_s:.2f} s")
+        return EncodeWorldModel.predict(self, obs, cands)
+
+
+def test_a_world_model_that_cannot_make_the_deadline_sheds_the_step_at_once():
+    opts = StepOptions(num_samples=8, num_candidates=3, deadline_s=2.0, deadline_margin_s=0.0)
+    wm = SheddingWorldModel(needs_s=5.0)
+    st = Steerer(ScalarPolicy(), wm, ValueCritic(), opts)
+    t0 = time.monotonic()
+    res = run(st.step(OBS))
+    assert time.monotonic() - t0 < 1.0  # not held until the 2 s deadline
+    assert res.fallback and res.fallback_reason == "world_model_shed" and "needs 5.0 s" in res.fallback_detail
+    assert res.chosen_index == 0 and 1.5 < wm.told[0] <= 2.0
+    assert not run(Steerer(ScalarPolicy(), SheddingWorldModel(needs_s=1.0), ValueCritic(), opts).step(OBS)).fallback
+    off = SheddingWorldModel(needs_s=5.0)  # shedding off: the world model is not told, and answers
+    assert not run(Steerer(ScalarPolicy(), off, ValueCritic(), opts.with_(shed=False)).step(OBS)).fallback
+    assert off.told == [None]
+
+
+def test_the_world_model_is_told_the_time_left_minus_the_critics_recent_share():
+    opts = StepOptions(num_samples=8, num_candidates=3, deadline_s=5.0, deadline_margin_s=0.0)
+    wm = SheddingWorldModel(needs_s=0.0)
+    st = Steerer(ScalarPolicy(), wm, ValueCritic(delay=0.01), opts)  # 3 pairs, 1 critic call of ~10 ms
+    run(st.step(OBS))
+    run(st.step(OBS))
+    assert wm.told[0] == pytest.approx(5.0, abs=0.05)  # nothing known of the critic yet
+    assert wm.told[1] < wm.told[0] - 0.009  # the critic's ~10 ms kept back
