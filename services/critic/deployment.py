@@ -17,6 +17,7 @@ Model work runs on one dedicated thread created in ``__init__``.
 from __future__ import annotations
 
 import asyncio
+import inspect
 import time
 from collections import Counter, deque
 from collections.abc import Callable
@@ -81,6 +82,9 @@ class CriticDeployment:
             make_critic, settings.backend, settings.path, **_backend_kwargs(settings)
         ).result()
         self._indexed = callable(getattr(self._critic, "compare_set", None))
+        # An async backend (the load test's latency model) batches for itself: its requests are awaited
+        # side by side, not merged into one call (which it would charge as one step).
+        self._async = inspect.iscoroutinefunction(self._critic.compare_set if self._indexed else self._critic.compare)
         self._batch.set_max_batch_size(settings.max_batch_size)
         self._batch.set_batch_wait_timeout_s(settings.batch_wait_timeout_s)
         self._batch_sizes: Counter[int] = Counter()
@@ -145,6 +149,8 @@ class CriticDeployment:
         for i in range(n):
             groups.setdefault((tasks[i], frames[i].shape[1:]), []).append(i)
         out: list[Any] = [None] * n
+        if self._async:
+            return await self._batch_async(tasks, frames, a_idx, b_idx)
         loop = asyncio.get_running_loop()
         for (task, _), idx in groups.items():
             try:
@@ -168,6 +174,21 @@ class CriticDeployment:
                 self._encodings += delta
                 self._m_enc.inc(delta)
         return out
+
+    async def _batch_async(self, tasks: list[str], frames: list[np.ndarray], a_idx: list[np.ndarray],
+                           b_idx: list[np.ndarray]) -> list[Any]:
+        async def one(i: int) -> Any:
+            t0 = time.perf_counter()
+            if self._indexed:
+                probs = await self._critic.compare_set(tasks[i], frames[i], a_idx[i], b_idx[i])
+            else:
+                probs = await self._critic.compare(tasks[i], frames[i][a_idx[i]], frames[i][b_idx[i]])
+            self._recent_ms.append((time.perf_counter() - t0) * 1e3)
+            self._account(i, a_idx[i], b_idx[i], counted=False)
+            return np.asarray(probs, dtype=np.float64).reshape(-1)
+
+        results = await asyncio.gather(*(one(i) for i in range(len(tasks))), return_exceptions=True)
+        return [_Failed(r) if isinstance(r, BaseException) else r for r in results]
 
     def _run_group(
         self, task: str, frames: list[np.ndarray], a_idx: list[np.ndarray], b_idx: list[np.ndarray]

@@ -28,6 +28,7 @@ import os
 import platform
 import secrets
 import shlex
+import socket
 import subprocess
 import sys
 import tempfile
@@ -70,6 +71,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--target", help="drive a running stack at HOST:PORT (loopback only) instead of starting one")
     p.add_argument("--token-file", help="with --target: file holding the orchestrator's bearer token")
     p.add_argument("--stats-file", help="with --target: the world model's stats file (for utilisation)")
+    p.add_argument("--stack-mode", choices=("embedded", "ray"), default="embedded",
+                   help="own stack: the models in the orchestrator's process (default) or as Ray Serve deployments")
     p.add_argument("--max-concurrent-steps", type=int, default=None, help="own stack: orchestrator admission limit")
     p.add_argument("--max-queued-steps", type=int, default=None, help="own stack: orchestrator queue limit")
     p.add_argument("--out", default="bench/results/loadtest.json", help="JSON report (the PNG goes beside it)")
@@ -152,14 +155,21 @@ def stack_settings(settings: Any, cost_file: Path, budget: float, scale: float, 
         o["max_queued_steps"] = args.max_queued_steps
     st = tree["steering"]
     st.update(deadline_s=budget * scale, deadline_margin_s=float(st["deadline_margin_s"]) * scale)
-    tree["http"].update(host="127.0.0.1", port=0, auth_token="")
+    # Serve's HTTP proxy (ray mode) needs a real port; the embedded REST server takes 0 (any free one).
+    tree["http"].update(host="127.0.0.1", port=_free_port() if args.stack_mode == "ray" else 0, auth_token="")
     return tree
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
 
 
 class OwnStack:
     """``python -m services.loadtest.server`` in a child process; ``target`` once its ready line came."""
 
-    def __init__(self, tree: dict[str, Any], workdir: Path, log_path: Path, token: str) -> None:
+    def __init__(self, tree: dict[str, Any], workdir: Path, log_path: Path, token: str, mode: str = "embedded") -> None:
         cfg = workdir / "settings.yaml"
         cfg.write_text(yaml.safe_dump(tree))
         env = {k: v for k, v in os.environ.items() if not k.startswith("ROBOCRITIC_")}  # the tree has them
@@ -167,11 +177,11 @@ class OwnStack:
         log_path.parent.mkdir(parents=True, exist_ok=True)
         self._log = log_path.open("w")
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "services.loadtest.server", "--config", str(cfg), "--mode", "embedded",
+            [sys.executable, "-m", "services.loadtest.server", "--config", str(cfg), "--mode", mode,
              "--log-level", "WARNING"],
             stdout=subprocess.PIPE, stderr=self._log, text=True, env=env,
         )
-        self.target = self._wait_ready(90.0)
+        self.target = self._wait_ready(90.0 if mode == "embedded" else 180.0)
 
     def _wait_ready(self, timeout: float) -> str:
         box: list[str] = []
@@ -301,7 +311,7 @@ def run(args: argparse.Namespace, settings: Any) -> int:
             tree = stack_settings(settings, cost_file, budget, scale, max(loads), args)
             log = Path(args.server_log) if args.server_log else Path(tmp) / "server.log"
             try:
-                stack = OwnStack(tree, Path(tmp), log, token)
+                stack = OwnStack(tree, Path(tmp), log, token, mode=args.stack_mode)
             except (RuntimeError, OSError) as exc:
                 print(f"robocritic loadtest: {exc}", file=sys.stderr)
                 with contextlib.suppress(OSError):
@@ -348,7 +358,7 @@ def run(args: argparse.Namespace, settings: Any) -> int:
         "steering": {"num_samples": n, "num_candidates": k, "shed": bool(settings.steering.shed)},
         "targets": {"max_fallback": args.max_fallback, "failed": 0, "p99_s_at_most": budget},
         "window": {"warmup_model_s": warmup, "duration_model_s": args.duration},
-        "stack": "external " + target if args.target else "own (embedded, loopback), server exit "
+        "stack": "external " + target if args.target else f"own ({args.stack_mode}, loopback), server exit "
                  f"code {server_rc}",
         "machine": f"{platform.machine()} {os.cpu_count()} CPUs, Python {platform.python_version()}",
         "when": time.strftime("%Y-%m-%dT%H:%M:%S%z"),

@@ -1,7 +1,7 @@
 """``python -m services.loadtest.server [--config FILE] [--set k=v ...] [robocritic serve options]``:
 ``robocritic serve`` with the latency-model backends registered (``policy/worldmodel/critic.backend:
 latency``, each section's ``path`` = the cost model's JSON file), in embedded mode unless ``--mode`` says
-otherwise. Prints the same ready line."""
+otherwise (``robocritic loadtest --stack-mode ray``). Prints the same ready line."""
 
 from __future__ import annotations
 
@@ -19,8 +19,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--config", help="YAML settings file")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
     serve_cli.add_arguments(p)
-    # The latency backends are async and share one GPU-slot pool: embedded mode (the Serve deployments
-    # call their backends synchronously on one model thread), whatever `robocritic serve` defaults to.
+    # Embedded unless asked: one process, no Ray start-up; `--mode ray` puts the latency backends in Serve
+    # replicas (the deployments await async backends on their event loops).
     p.set_defaults(mode="embedded")
     args = p.parse_args(argv)
     try:

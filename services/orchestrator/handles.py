@@ -17,6 +17,7 @@ Adapter module: it imports ray, so only processes that have ray installed import
 from __future__ import annotations
 
 import asyncio
+import time
 from typing import Any
 
 import numpy as np
@@ -66,9 +67,12 @@ class WorldModelHandle:
     async def predict(self, obs: Observation, candidates: np.ndarray,
                       deadline_s: float | None = None) -> FrameSet | np.ndarray:
         cands = np.asarray(candidates)
+        # Sent as a wall-clock instant: the request may wait in Serve's router (this process) before a
+        # replica takes it, and that wait must count against the time left.
+        at = None if deadline_s is None else time.time() + float(deadline_s)
         if not self.by_reference:
-            return await _result(self.handle.predict.remote(obs, cands, deadline_s))
-        frames: FrameSet = await _result(self.handle.predict_ref.remote(obs, cands, deadline_s))
+            return await _result(self.handle.predict.remote(obs, cands, at))
+        frames: FrameSet = await _result(self.handle.predict_ref.remote(obs, cands, at))
         shape = tuple(frames.shape)
         if len(shape) != 4 or shape[0] != len(cands) or shape[3] != 3 or frames.dtype != "uint8":
             raise ValueError(f"world model returned frames of shape {shape} dtype {frames.dtype}")

@@ -132,9 +132,10 @@ class Steerer:
         self._executors: dict[str, ThreadPoolExecutor] = {}
         self._policy_takes_seed = takes_keyword(getattr(policy, "sample", None), "seed")
         self._wm_takes_deadline = takes_keyword(getattr(worldmodel, "predict", None), "deadline_s")
-        # What the critic stage has been taking (EWMA, seconds): the world model is told the step's time
-        # left minus this, so a world model that sheds does so with the critic's share kept back.
-        self._critic_s = 0.0
+        # What the critic stage has been taking, as TCP estimates a round trip (smoothed mean and mean
+        # deviation, seconds): the world model is told the step's time left minus mean + 2 x deviation,
+        # so a step admitted at the edge of its deadline still leaves the critic its time.
+        self._critic_s = self._critic_dev_s = 0.0
 
     async def step(self, obs: Observation, options: StepOptions | None = None) -> StepResult:
         opt = options or self.options
@@ -199,7 +200,8 @@ class Steerer:
         t = self._clock()
         predict: Callable[..., Any] = self.worldmodel.predict  # type: ignore[union-attr]
         if self._wm_takes_deadline and opt.shed:
-            predict = functools.partial(predict, deadline_s=max(0.0, deadline - t - self._critic_s))
+            reserve = self._critic_s + 2.0 * self._critic_dev_s
+            predict = functools.partial(predict, deadline_s=max(0.0, deadline - t - reserve))
         frames = await self._call("world_model", predict, obs, cands)
         timings["world_model"] = (self._clock() - t) * 1e3
         frames = _check_frames(frames, k, opaque_ok=hasattr(self.critic, "compare_set"))
@@ -222,7 +224,11 @@ class Steerer:
             swapped = probs[len(i):] if opt.debias else None
             result = tournament(pairwise_from_probs(k, probs[: len(i)], swapped))
         critic_s = self._clock() - t
-        self._critic_s = critic_s if self._critic_s == 0.0 else 0.8 * self._critic_s + 0.2 * critic_s
+        if self._critic_s == 0.0:
+            self._critic_s, self._critic_dev_s = critic_s, critic_s / 2
+        else:
+            self._critic_dev_s = 0.75 * self._critic_dev_s + 0.25 * abs(self._critic_s - critic_s)
+            self._critic_s = 0.875 * self._critic_s + 0.125 * critic_s
         timings["critic"] = critic_s * 1e3
         return frames, result
 

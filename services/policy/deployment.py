@@ -118,10 +118,12 @@ class PolicyDeployment:
                 out = await self._call(many, observations, n)
             return list(np.asarray(out, dtype=np.float32))
         one = self._policy.sample
-        if seeded and self._sample_takes_seed:
-            return [np.asarray(await self._call(functools.partial(one, seed=s), o, n), dtype=np.float32)
-                    for o, s in zip(observations, seeds, strict=True)]
-        return [np.asarray(await self._call(one, o, n), dtype=np.float32) for o in observations]
+        calls = [functools.partial(one, seed=s) if seeded and self._sample_takes_seed else one for s in seeds]
+        if inspect.iscoroutinefunction(one):  # an async backend batches for itself: let the calls overlap
+            outs = await asyncio.gather(*(self._call(f, o, n) for f, o in zip(calls, observations, strict=True)))
+        else:
+            outs = [await self._call(f, o, n) for f, o in zip(calls, observations, strict=True)]
+        return [np.asarray(x, dtype=np.float32) for x in outs]
 
     async def _call(self, fn: Callable[..., Any], *args: Any) -> Any:
         if inspect.iscoroutinefunction(fn):

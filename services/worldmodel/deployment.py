@@ -22,6 +22,7 @@ import dataclasses
 import functools
 import inspect
 import os
+import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -115,16 +116,17 @@ class WorldModelDeployment:
             boundaries=[5, 10, 25, 50, 100, 250, 500, 1000, 2500, 5000, 10000, 30000],
         )
 
-    async def predict(self, obs: Observation, candidates: np.ndarray, deadline_s: float | None = None) -> np.ndarray:
-        """Terminal frames ``[K, h, w, 3]`` uint8, one per candidate chunk ``[K, H, D]``. With ``deadline_s``
-        (seconds the caller will wait) a request this replica cannot answer in time is refused at once
-        (:class:`WouldMissDeadline`): by the backend when it takes ``deadline_s`` itself (it knows its own
-        queue), else when the requests ahead on the model thread plus this one, at the recent per-request
-        time, would take longer."""
+    async def predict(self, obs: Observation, candidates: np.ndarray, deadline_at: float | None = None) -> np.ndarray:
+        """Terminal frames ``[K, h, w, 3]`` uint8, one per candidate chunk ``[K, H, D]``. With ``deadline_at``
+        (the wall-clock instant, ``time.time()``, after which the caller stops waiting) a request this
+        replica cannot answer in time is refused at once (:class:`WouldMissDeadline`): by the backend when
+        its ``predict`` takes ``deadline_s`` (it knows its own queue), else when the requests ahead on the
+        model thread plus this one, at the recent per-request time, would take longer."""
         if not isinstance(obs, Observation):
             raise TypeError(f"obs must be an Observation, got {type(obs).__name__}")
         cands, obs = _writable(_check_candidates(candidates)), _owned(obs)
         fn: Any = self._model.predict
+        deadline_s = None if deadline_at is None else float(deadline_at) - time.time()
         if deadline_s is not None:
             if self._backend_takes_deadline:
                 fn = functools.partial(fn, deadline_s=float(deadline_s))
@@ -148,9 +150,9 @@ class WorldModelDeployment:
         self._requests += 1
         return _check_frames(frames, len(cands))
 
-    async def predict_ref(self, obs: Observation, candidates: np.ndarray, deadline_s: float | None = None) -> FrameSet:
+    async def predict_ref(self, obs: Observation, candidates: np.ndarray, deadline_at: float | None = None) -> FrameSet:
         """Like ``predict``, but the frames stay in the object store; the reply is a small FrameSet."""
-        frames = await self.predict(obs, candidates, deadline_s)
+        frames = await self.predict(obs, candidates, deadline_at)
         return FrameSet(ref=ray.put(frames), shape=tuple(int(d) for d in frames.shape), dtype=str(frames.dtype))
 
     def stats(self) -> dict[str, Any]:

@@ -4,8 +4,9 @@ Backends are registered lazily (``"module:attr"`` strings, or callables), as in
 ``services/policy/factory.py``: asking for one backend never imports another's heavy dependencies. A
 loader is called as ``fn(settings: WorldModelSettings, **kw)`` and returns a ``WorldModel``.
 
-The action-conditioned HunyuanVideo-1.5 backend registers itself here as ``"hunyuan"`` when it lands
-(``register_backend("hunyuan", "services.worldmodel.hunyuan...:load")``); until then only ``"sim"`` exists.
+Built in: ``"sim"`` (the simulator renders each candidate's terminal frame) and ``"hunyuan"`` (the
+action-conditioned HunyuanVideo-1.5 model, ``services/worldmodel/hunyuan/backend.py``); the load test adds
+``"latency"``.
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """``robocritic loadtest`` end to end (as ``python -m services.loadtest.cli``): its own stack in a child
 process with the latency backends, simulated robots over gRPC on loopback, the JSON report and the PNG;
-overload is refused quickly with RESOURCE_EXHAUSTED; bad input exits 2 naming the option. Time scale
-0.01: a 25 s model step sleeps 0.25 s."""
+overload is refused quickly with RESOURCE_EXHAUSTED or shed at once; the stack can run in Ray Serve; bad
+input exits 2 naming the option. Time scale 0.01-0.02: a 25 s model step sleeps 0.25-0.5 s."""
 
 from __future__ import annotations
 
@@ -63,6 +63,34 @@ def test_overload_is_refused_quickly_and_queues_stay_bounded(tmp_path):
     assert p["max_s"] <= rep["budget_s"] + 1.0, p
     assert not p["passed"] and proc.returncode == 1
     assert rep["capacity_robots"] == 0
+
+
+def test_past_capacity_steps_are_shed_at_once_and_goodput_holds(tmp_path):
+    common = ("--preset", "paper-a100-sp8", "--time-scale", "0.02", "--robots", "3", "--load", "3",
+              "--duration", "200", "--warmup", "30")
+    _, shed = _run(tmp_path, *common)
+    _, unshed = _run(tmp_path, *common, "--set", "steering.shed=false")
+    assert shed is not None and unshed is not None
+    (on,), (off,) = shed["points"], unshed["points"]
+    assert shed["steering"]["shed"] is True and unshed["steering"]["shed"] is False
+    # 3 robots on a node that holds 1: with shedding the others' steps fall back at once...
+    assert on["fallback_reasons"].get("world_model_shed", 0) > 0 and on["p50_s"] < 3.0, on
+    assert on["steered_steps_per_s"] > 0.02, on  # ...and the node keeps steering (1 robot: ~0.045/s)
+    # without it every step waits behind videos that end after its deadline
+    assert "world_model_shed" not in off["fallback_reasons"] and off["p50_s"] > 20.0, off
+    assert on["steered_steps_per_s"] > off["steered_steps_per_s"]
+
+
+@pytest.mark.timeout(240)
+def test_the_stack_under_test_can_run_the_models_in_ray_serve(tmp_path):
+    proc, rep = _run(tmp_path, "--stack-mode", "ray", "--preset", "distilled-a100", "--time-scale", "0.02",
+                     "--robots", "2", "--load", "2", "--duration", "100", "--warmup", "20", timeout=220)
+    assert rep is not None, proc.stderr
+    (p,) = rep["points"]
+    assert rep["stack"].startswith("own (ray") and "exit code 0" in rep["stack"], rep["stack"]
+    assert p["steps"] > 0 and p["failed"] == 0, p
+    assert 7.3 <= p["p50_s"] < 7.3 + 6.0, p  # a lone step's cost: the latency backends ran in the replicas
+    assert p["utilisation"] is not None and p["utilisation"] > 0.2, p  # the replica wrote its slot accounting
 
 
 @pytest.mark.parametrize("args,needle", [

@@ -31,6 +31,7 @@ ray = pytest.importorskip("ray")
 from ray import serve  # noqa: E402
 
 from services.app import build_app  # noqa: E402
+from services.common.deadlines import WouldMissDeadline  # noqa: E402
 from services.common.settings import load_settings  # noqa: E402
 from services.common.types import Observation  # noqa: E402
 from services.critic.factory import register_backend as register_critic  # noqa: E402
@@ -224,8 +225,14 @@ def test_steer_step_through_handles(app):
 
 def test_late_or_failing_models_fall_back_by_stage(app):
     steerer = Steerer(*app_handles(), StepOptions.from_settings(app.settings.steering))
-    late = _run(steerer.step(app.obs, steerer.options.with_(deadline_s=0.12, deadline_margin_s=0.0)))
+    late = _run(steerer.step(app.obs, steerer.options.with_(deadline_s=0.12, deadline_margin_s=0.0, shed=False)))
     assert late.fallback and late.fallback_reason in ("world_model_deadline", "critic_deadline")
+    # Shedding on, and told less time than the replica's recent requests took: refused by the replica,
+    # named as such, well before the deadline.
+    _, wm, _ = app_handles()
+    recent_s = float(np.median(_run(wm.handle.stats.remote())["recent_predict_ms"])) / 1e3
+    with pytest.raises(WouldMissDeadline, match="request\\(s\\) ahead"):
+        _run(wm.predict(app.obs, np.zeros((K, H, 4), np.float32), deadline_s=recent_s / 4))
     if HAVE_SIM:  # the world model's error reaches the orchestrator in its small reply: named correctly
         bad = Observation(task=TASK, state=app.obs.state, session_id="s0")  # no sim snapshot
         failed = _run(steerer.step(bad))
