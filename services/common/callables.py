@@ -7,9 +7,11 @@ from collections.abc import Callable
 from typing import Any
 
 
-def takes_keyword(fn: Callable[..., Any], name: str) -> bool:
+def takes_keyword(fn: Callable[..., Any] | None, name: str) -> bool:
     """True when ``fn`` accepts ``name=`` (a parameter of that name, or ``**kwargs``). Checked once per
-    backend by callers, not per call: ``inspect.signature`` is not free."""
+    backend by callers, not per call: ``inspect.signature`` is not free. ``None`` (no such method): False."""
+    if fn is None:
+        return False
     try:
         params = inspect.signature(fn).parameters
     except (TypeError, ValueError):
