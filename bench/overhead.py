@@ -23,7 +23,6 @@ import asyncio
 import json
 import os
 import shlex
-import socket
 import sys
 import threading
 import time
@@ -38,12 +37,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("RAY_AUTH_MODE", "disabled")
 
 TASK, IC = "push-v3", 100
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def observation():
@@ -178,9 +171,10 @@ def main() -> int:
     ap.add_argument("--no-serve", action="store_true")
     ap.add_argument("--out", default=str(REPO / "bench/results/overhead.json"))
     args = ap.parse_args()
+    from services.common.net import free_port
     from services.common.settings import load_settings
 
-    settings = load_settings(overrides={"orchestrator": {"grpc_port": 0}, "http": {"port": _free_port()}})
+    settings = load_settings(overrides={"orchestrator": {"grpc_port": 0}, "http": {"port": free_port()}})
     obs = observation()
     st = settings.steering
     result: dict[str, Any] = {"num_samples": st.num_samples, "num_candidates": st.num_candidates,

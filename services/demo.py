@@ -16,7 +16,6 @@ import json
 import os
 import shlex
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -25,6 +24,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from services.common.net import free_port
 from services.sim.tasks import DEFAULT_TASKS, EVAL_ICS
 
 READY_PREFIX = "robocritic serve: ready"
@@ -43,19 +43,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="cap on the recorded episodes exported to viewer.html (default: all)")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 class ServerProcess:
     """``robocritic serve`` in a child process with its own settings file; stdout/stderr to a log."""
 
     def __init__(self, settings: Any, mode: str, log_path: Path) -> None:
         import yaml
 
-        self.grpc_port, self.http_port = _free_port(), _free_port()
+        self.grpc_port, self.http_port = free_port(), free_port()
         cfg = settings.model_dump(mode="json")
         self._cfg = tempfile.NamedTemporaryFile("w", suffix=".yaml", prefix="robocritic-demo-", delete=False)
         yaml.safe_dump(cfg, self._cfg)

@@ -145,12 +145,12 @@ class CriticDeployment:
         self._batch_sizes[n] += 1
         self._recent_batches.append(n)
         self._m_batch.observe(n)
+        if self._async:
+            return await self._batch_async(tasks, frames, a_idx, b_idx)
         groups: dict[tuple, list[int]] = {}
         for i in range(n):
             groups.setdefault((tasks[i], frames[i].shape[1:]), []).append(i)
         out: list[Any] = [None] * n
-        if self._async:
-            return await self._batch_async(tasks, frames, a_idx, b_idx)
         loop = asyncio.get_running_loop()
         for (task, _), idx in groups.items():
             try:

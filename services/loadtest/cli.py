@@ -28,7 +28,6 @@ import os
 import platform
 import secrets
 import shlex
-import socket
 import subprocess
 import sys
 import tempfile
@@ -39,6 +38,7 @@ from typing import Any
 
 import yaml
 
+from services.common.net import free_port
 from services.loadtest.costmodel import PRESETS, CostModel, preset
 from services.loadtest.robots import run_point
 
@@ -156,14 +156,8 @@ def stack_settings(settings: Any, cost_file: Path, budget: float, scale: float, 
     st = tree["steering"]
     st.update(deadline_s=budget * scale, deadline_margin_s=float(st["deadline_margin_s"]) * scale)
     # Serve's HTTP proxy (ray mode) needs a real port; the embedded REST server takes 0 (any free one).
-    tree["http"].update(host="127.0.0.1", port=_free_port() if args.stack_mode == "ray" else 0, auth_token="")
+    tree["http"].update(host="127.0.0.1", port=free_port() if args.stack_mode == "ray" else 0, auth_token="")
     return tree
-
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 class OwnStack:

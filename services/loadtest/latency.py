@@ -63,9 +63,9 @@ class SlotPool:
     def queued(self) -> int:
         return len(self._waiters)
 
-    def queued_demand(self) -> list[int]:
-        """Slots asked for by each waiting request, in queue order."""
-        return [n for n, fut in self._waiters if not fut.done()]
+    def waiting(self) -> int:
+        """Requests still waiting (a cancelled one may sit in the queue until it reaches the head)."""
+        return sum(not fut.done() for _, fut in self._waiters)
 
     async def acquire(self, n: int) -> None:
         if not 1 <= n <= self.slots:
@@ -226,9 +226,10 @@ class LatencyWorldModel:
         g, now, dur = self.cost.gpus_per_video, time.monotonic(), self.cost.video_s * self.cost.time_scale
         units = self.pool.slots // g
         free_at = sorted(self._ends.values())[:units]
-        free_at = sorted([now] * (units - len(free_at)) + free_at)
+        free_at += [now] * (units - len(free_at))
+        heapq.heapify(free_at)
         done = now
-        for _ in range(len(self.pool.queued_demand()) + k):
+        for _ in range(self.pool.waiting() + k):
             start = max(heapq.heappop(free_at), now)
             done = start + dur
             heapq.heappush(free_at, done)

@@ -329,19 +329,15 @@ class SteeringService:
     # -------------------------------------------------------------------------------------- steps
 
     def step_options(self, opts: SessionOptions, budget_s: float, seq: int | None = None) -> StepOptions:
-        s = self.steering_defaults
-        return StepOptions(
+        # Server settings first (StepOptions.from_settings maps every one), then what the session chose.
+        return StepOptions.from_settings(self.steering_defaults).with_(
             seed=None if seq is None else step_seed(opts.seed, seq),
             steering=opts.steering,
             num_samples=opts.num_samples,
             num_candidates=opts.num_candidates,
             execute_steps=opts.execute_steps,
             deadline_s=budget_s,
-            deadline_margin_s=s.deadline_margin_s,
             debias=opts.debias,
-            gripper_dims=tuple(s.gripper_dims),
-            gripper_weight=s.gripper_weight,
-            shed=s.shed,
         )
 
     async def step(

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import asyncio
 import functools
-import inspect
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -24,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from services.common.callables import takes_keyword
+from services.common.callables import call_model, takes_keyword
 from services.common.deadlines import WouldMissDeadline
 from services.common.types import Observation
 from services.critic.interface import Critic
@@ -233,13 +232,10 @@ class Steerer:
         return frames, result
 
     async def _call(self, name: str, fn: Callable[..., Any], *args: Any) -> Any:
-        if inspect.iscoroutinefunction(fn):
-            return await fn(*args)
         pool = self._executors.get(name)
-        if pool is None:
+        if pool is None:  # starts no thread until a sync model is called
             pool = self._executors[name] = ThreadPoolExecutor(1, thread_name_prefix=f"steer-{name}")
-        out = await asyncio.get_running_loop().run_in_executor(pool, lambda: fn(*args))
-        return await out if inspect.isawaitable(out) else out
+        return await call_model(fn, *args, executor=pool)
 
     def _finish(
         self, t0: float, timings: dict[str, float], chunk: np.ndarray, opt: StepOptions, chosen: int,

@@ -25,7 +25,7 @@ import numpy as np
 from ray import serve
 from ray.serve import metrics
 
-from services.common.callables import takes_keyword
+from services.common.callables import call_model, takes_keyword
 from services.common.replicas import replica_options, torch_device
 from services.common.settings import PolicySettings
 from services.common.types import Observation
@@ -54,8 +54,8 @@ class PolicyDeployment:
         self._policy = self._thread.submit(
             make_policy, settings.backend, settings.path, **_backend_kwargs(settings)
         ).result()
-        many = getattr(self._policy, "sample_many", None)
-        self._many_takes_seeds = many is not None and takes_keyword(many, "seeds")
+        self._many = getattr(self._policy, "sample_many", None)
+        self._many_takes_seeds = takes_keyword(self._many, "seeds")
         self._sample_takes_seed = takes_keyword(self._policy.sample, "seed")
         self._sample_batch.set_max_batch_size(settings.max_batch_size)
         self._sample_batch.set_batch_wait_timeout_s(settings.batch_wait_timeout_s)
@@ -109,7 +109,7 @@ class PolicyDeployment:
         """One backend call for every observation of the group: ``sample_many`` if the backend has it
         (with per-observation ``seeds`` when it takes them), else ``sample`` per observation; sync
         backends run on the model thread, async ones are awaited."""
-        many = getattr(self._policy, "sample_many", None)
+        many = self._many
         seeded = any(s is not None for s in seeds)
         if many is not None:
             if seeded and self._many_takes_seeds:
@@ -126,9 +126,7 @@ class PolicyDeployment:
         return [np.asarray(x, dtype=np.float32) for x in outs]
 
     async def _call(self, fn: Callable[..., Any], *args: Any) -> Any:
-        if inspect.iscoroutinefunction(fn):
-            return await fn(*args)
-        return await asyncio.get_running_loop().run_in_executor(self._thread, lambda: fn(*args))
+        return await call_model(fn, *args, executor=self._thread)
 
     def _record(self, size: int) -> None:
         self._batch_sizes[size] += 1

@@ -20,7 +20,6 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import functools
-import inspect
 import os
 import time
 from collections import deque
@@ -33,7 +32,7 @@ import ray
 from ray import serve
 from ray.serve import metrics
 
-from services.common.callables import takes_keyword
+from services.common.callables import call_model, takes_keyword
 from services.common.deadlines import WouldMissDeadline
 from services.common.replicas import replica_options
 from services.common.settings import WorldModelSettings
@@ -140,8 +139,7 @@ class WorldModelDeployment:
         t0 = loop.time()
         self._inflight += 1
         try:
-            out = fn(obs, cands) if inspect.iscoroutinefunction(fn) else None
-            frames = await out if out is not None else await loop.run_in_executor(self._thread, fn, obs, cands)
+            frames = await call_model(fn, obs, cands, executor=self._thread)
         finally:
             self._inflight -= 1
         ms = (loop.time() - t0) * 1e3
