@@ -13,7 +13,8 @@ services:
     environment:
       # Read by services.app:app_builder on the head (ROBOCRITIC_<SECTION>__<KEY>): the paper's
       # Qwen2.5-VL critic from a local checkpoint and the policy on the GPU. The world model stays the
-      # simulator until the video backend lands (then: ROBOCRITIC_WORLDMODEL__BACKEND/PATH/NUM_GPUS).
+      # simulator here; the video model is ROBOCRITIC_WORLDMODEL__BACKEND=hunyuan with __PATH and
+      # __NUM_GPUS (docs/worldmodel.md).
       ROBOCRITIC_CRITIC__BACKEND: vlm
       ROBOCRITIC_CRITIC__PATH: /models/critic
       ROBOCRITIC_CRITIC__NUM_GPUS: "0.5"
@@ -38,3 +39,7 @@ services:
       args:
         TORCH_INDEX: https://download.pytorch.org/whl/cu128
         EXTRAS: sim,vlm
+    environment:
+      # The steering core runs here: robots share the GPU video pool closed loop, and pacing keeps their
+      # phases spread (docs/deploy.md, "Pacing").
+      ROBOCRITIC_STEERING__PACE: "true"

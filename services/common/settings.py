@@ -38,6 +38,11 @@ class SteeringSettings(_Section):
     # Tell world models the time a step has left (minus the critic's recent share), so one that cannot
     # make it refuses at once (fallback "world_model_shed") instead of answering after the deadline.
     shed: bool = True
+    # Hold a steered answer that came faster than the node's recent steps to their mean, so closed-loop
+    # robots sharing a saturated GPU pool keep evenly spread phases (services/orchestrator/pacing.py).
+    # Off by default: it only pays on a loaded multi-robot node (on in the GPU deploy configs).
+    pace: bool = False
+    pace_window: int = Field(8, ge=1, le=1024)
 
 
 class PolicySettings(_Section):

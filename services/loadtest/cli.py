@@ -349,7 +349,8 @@ def run(args: argparse.Namespace, settings: Any) -> int:
         "ideal": ideal,
         "cost_model": cost.with_(time_scale=scale, stats_file="").to_dict(),
         "time_scale": scale,
-        "steering": {"num_samples": n, "num_candidates": k, "shed": bool(settings.steering.shed)},
+        "steering": {"num_samples": n, "num_candidates": k, "shed": bool(settings.steering.shed),
+                     "pace": bool(settings.steering.pace)},
         "targets": {"max_fallback": args.max_fallback, "failed": 0, "p99_s_at_most": budget},
         "window": {"warmup_model_s": warmup, "duration_model_s": args.duration},
         "stack": "external " + target if args.target else f"own ({args.stack_mode}, loopback), server exit "

@@ -10,7 +10,8 @@ by Ray's metrics agent.
 name                                        type      labels / meaning
 =========================================== ========= ====================================================
 robocritic_step_stage_seconds               histogram ``stage``: policy, fps, world_model, critic (model
-                                                      time inside the step), plan (the steering core),
+                                                      time inside the step), pace (an answer held,
+                                                      steering.pace), plan (the steering core),
                                                       queue (waiting for a slot), total (receipt to reply)
 robocritic_steps_total                      counter   ``result``: steered, fallback, base (steering off)
 robocritic_fallbacks_total                  counter   ``reason``: world_model_deadline, world_model_shed, critic_error, ...
@@ -102,7 +103,7 @@ def observe_step(reply: Any, *, debias: bool = False, indexed_critic: bool = Fal
     """Count one answered step (a ``StepReply``) and log its one-line summary."""
     r = reply.result
     tm = r.timings_ms
-    for stage in ("policy", "fps", "world_model", "critic"):
+    for stage in ("policy", "fps", "world_model", "critic", "pace"):
         if stage in tm:
             STEP_SECONDS.labels(stage).observe(tm[stage] / 1e3)
     STEP_SECONDS.labels("plan").observe(tm.get("total", 0.0) / 1e3)

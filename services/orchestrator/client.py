@@ -64,7 +64,8 @@ class Chunk:
             fallback_reason=msg.fallback_reason, fallback_detail=msg.fallback_detail,
             dropped_observations=msg.dropped_observations,
             timings_ms={"policy": t.policy_ms, "fps": t.fps_ms, "world_model": t.world_model_ms,
-                        "critic": t.critic_ms, "total": t.total_ms, "queue": t.queue_ms},
+                        "critic": t.critic_ms, "total": t.total_ms, "queue": t.queue_ms,
+                        "pace": t.pace_ms},
             candidate_indices=list(d.candidate_indices), votes=list(d.votes),
             pairwise=codec.tensor_from_proto(d.pairwise, "pairwise") if d.HasField("pairwise") else None,
         )

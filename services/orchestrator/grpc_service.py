@@ -111,6 +111,7 @@ def chunk_to_proto(reply: StepReply) -> steering_pb2.ActionChunk:
     msg.timings.CopyFrom(steering_pb2.StageTimings(
         policy_ms=tm.get("policy", 0.0), fps_ms=tm.get("fps", 0.0), world_model_ms=tm.get("world_model", 0.0),
         critic_ms=tm.get("critic", 0.0), total_ms=reply.total_ms, queue_ms=reply.queue_ms,
+        pace_ms=tm.get("pace", 0.0),
     ))
     diag = msg.diagnostics
     diag.num_samples = reply.num_samples

@@ -27,6 +27,7 @@ from services.common.callables import call_model, takes_keyword
 from services.common.deadlines import WouldMissDeadline
 from services.common.types import Observation
 from services.critic.interface import Critic
+from services.orchestrator.pacing import Pacer
 from services.orchestrator.selection import (
     TournamentResult,
     all_pairs,
@@ -63,6 +64,10 @@ class StepOptions:
     seed: int | None = None
     # Pass the step's time left to world models that take ``deadline_s=`` (they may refuse early).
     shed: bool = True
+    # Hold a steered answer that came faster than the recent steps to their mean (services/orchestrator/
+    # pacing.py); ``pace_window`` steps make the mean, and is read once, when the Steerer is built.
+    pace: bool = False
+    pace_window: int = 8
 
     @classmethod
     def from_settings(cls, s: Any) -> StepOptions:
@@ -76,6 +81,8 @@ class StepOptions:
             gripper_dims=tuple(s.gripper_dims),
             gripper_weight=s.gripper_weight,
             shed=s.shed,
+            pace=s.pace,
+            pace_window=s.pace_window,
         )
 
     def with_(self, **changes: Any) -> StepOptions:
@@ -135,6 +142,7 @@ class Steerer:
         # deviation, seconds): the world model is told the step's time left minus mean + 2 x deviation,
         # so a step admitted at the edge of its deadline still leaves the critic its time.
         self._critic_s = self._critic_dev_s = 0.0
+        self._pacer = Pacer(self.options.pace_window)
 
     async def step(self, obs: Observation, options: StepOptions | None = None) -> StepResult:
         opt = options or self.options
@@ -169,6 +177,12 @@ class Steerer:
         except Exception as exc:  # a model failure must never stall or crash the robot's step
             return self._finish(t0, timings, cands[0], opt, 0, True, f"{stage.name}_error",
                                 detail=f"{type(exc).__name__}: {exc}"[:300], idx=idx, cands=cands)
+        if opt.pace:
+            now = self._clock()
+            hold = self._pacer.hold_s(now - t0, deadline - now)
+            if hold > 0:
+                await asyncio.sleep(hold)
+            timings["pace"] = hold * 1e3
         return self._finish(t0, timings, cands[result.winner], opt, result.winner, False, "",
                             idx=idx, cands=cands, frames=frames, result=result)
 

@@ -20,8 +20,8 @@ from .conftest import DEPLOY, one, pod_specs, render
 kubernetes_validate = pytest.importorskip("kubernetes_validate")
 K8S_VERSION = "1.32.0"  # the kubectl client on the build machine
 CRD = Path(os.environ.get("ROBOCRITIC_KUBERAY_CRD", "/work/shared/data/kuberay/ray.io_rayservices.yaml"))
-# Backends a manifest may name before their code lands: the video world model (see overlays/gpu/settings.yaml).
-PENDING_BACKENDS = {"worldmodel": {"hunyuan"}}
+# Backends a manifest may name before their code lands (none now: the video world model has landed).
+PENDING_BACKENDS: dict[str, set[str]] = {}
 
 
 def _settings_file(docs, tmp_path) -> Path:
@@ -124,7 +124,7 @@ def test_settings_and_env_keys_exist_and_backends_are_registered(overlay, tmp_pa
         backend = getattr(s, section).backend
         assert backend in names or backend in PENDING_BACKENDS.get(section, set()), (overlay, section, backend)
     if overlay == "gpu":
-        assert s.worldmodel.backend == "hunyuan"  # the video model, registered or pending
+        assert s.worldmodel.backend == "hunyuan"  # the video model
 
 
 def test_ports_probes_and_service_names_line_up(overlay, tmp_path):

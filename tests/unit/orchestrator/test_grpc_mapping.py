@@ -3,6 +3,7 @@ import numpy as np
 
 from services.common.codec import CodecError
 from services.common.pb.robocritic.v1 import steering_pb2
+from services.orchestrator.client import Chunk
 from services.orchestrator.grpc_service import chunk_to_proto, options_from_proto, status_for
 from services.orchestrator.selection import tournament
 from services.orchestrator.service import (
@@ -46,7 +47,7 @@ def _reply(fallback, steering=True):
     k = 3
     res = tournament(np.array([[0.5, 0.2, 0.9], [0.8, 0.5, 0.6], [0.1, 0.4, 0.5]]))
     r = StepResult(actions=np.zeros((8, 4), np.float32), execute_steps=4, chosen_index=0 if fallback else 1,
-                   fallback=fallback, fallback_reason="critic_deadline" if fallback else "", timings_ms={"policy": 1.0},
+                   fallback=fallback, fallback_reason="critic_deadline" if fallback else "", timings_ms={"policy": 1.0, "pace": 2.5},
                    candidate_indices=np.arange(k), candidates=np.zeros((k, 8, 4)), result=None if fallback else res)
     rec = SessionRecord(session_id="s", options=SessionOptions())
     return StepReply("s", 3, r, steering, 16, 2, 0.5, 9.0, rec)
@@ -58,6 +59,7 @@ def test_action_chunk_fields():
     assert list(m.diagnostics.shape if False else m.diagnostics.pairwise.shape) == [3, 3]
     assert m.diagnostics.pairwise.dtype == 1 and list(m.diagnostics.candidate_indices) == [0, 1, 2]
     assert m.timings.total_ms == 9.0 and m.timings.queue_ms == 0.5 and m.timings.policy_ms == 1.0
+    assert m.timings.pace_ms == 2.5 and Chunk.from_proto(m).timings_ms["pace"] == 2.5
     m = chunk_to_proto(_reply(True))
     assert m.chosen_index == -1 and m.fallback and m.fallback_reason == "critic_deadline"
     assert not m.diagnostics.HasField("pairwise")

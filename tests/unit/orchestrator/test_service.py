@@ -192,8 +192,9 @@ def test_the_session_seed_makes_each_steps_policy_seed():
 
 def test_step_options_carry_the_servers_steering_settings():
     s = settings()
-    s = s.model_copy(update={"steering": s.steering.model_copy(update={"shed": False, "gripper_weight": 0.25})})
+    s = s.model_copy(update={"steering": s.steering.model_copy(update={"shed": False, "gripper_weight": 0.25, "pace": True, "pace_window": 3})})
     svc = service(s=s)
     so = svc.step_options(svc.resolve_options({"task": "push"}), 1.5, seq=0)
     assert so.shed is False and so.gripper_weight == 0.25 and so.deadline_s == 1.5
+    assert so.pace is True and so.pace_window == 3
     assert service().step_options(svc.resolve_options({"task": "push"}), 1.5).shed is True  # the default

@@ -244,3 +244,44 @@ def test_the_world_model_is_told_the_time_left_minus_the_critics_recent_share():
     run(st.step(OBS))
     assert wm.told[0] == pytest.approx(5.0, abs=0.05)  # nothing known of the critic yet
     assert wm.told[1] < wm.told[0] - 0.009  # the critic's ~10 ms kept back
+
+
+class TimedWorldModel(EncodeWorldModel):
+    """Each predict takes the next of ``delays`` seconds."""
+
+    def __init__(self, delays):
+        self.delays = list(delays)
+
+    async def predict(self, obs, cands):
+        await asyncio.sleep(self.delays.pop(0))
+        return EncodeWorldModel.predict(self, obs, cands)
+
+
+def _totals(opts, delays, critic=None):
+    st = Steerer(ScalarPolicy(), TimedWorldModel(delays), critic or ValueCritic(), opts)
+    out = [run(st.step(OBS)) for _ in delays]
+    st.close()
+    return out
+
+
+def test_pacing_holds_a_fast_steered_answer_to_the_recent_mean():
+    opts = StepOptions(num_samples=8, num_candidates=3, deadline_s=5.0, pace=True, pace_window=8)
+    slow, _, fast = _totals(opts, [0.3, 0.3, 0.0])
+    assert slow.timings_ms["pace"] == 0.0  # nothing faster than itself yet
+    assert 150 <= fast.timings_ms["pace"] <= 260  # held to ~(300 + 300 + 0) / 3 ms
+    assert fast.timings_ms["total"] >= 150 and not fast.fallback
+    off = _totals(opts.with_(pace=False), [0.3, 0.3, 0.0])[2]
+    assert "pace" not in off.timings_ms and off.timings_ms["total"] < 100
+
+
+def test_pacing_never_holds_past_the_deadline_nor_counts_fallbacks():
+    opts = StepOptions(num_samples=8, num_candidates=3, deadline_s=0.5, deadline_margin_s=0.0, pace=True, pace_window=2)
+    # 0.45 s then an instant step: the mean (~0.23 s) is inside the deadline, so the hold is too.
+    first, second = _totals(opts, [0.45, 0.0])
+    assert second.timings_ms["total"] <= 500 and 150 <= second.timings_ms["pace"] <= 260
+    # A step that falls back (world model too slow) is answered at once and does not enter the mean.
+    st = Steerer(ScalarPolicy(), TimedWorldModel([0.0, 2.0, 0.0]), ValueCritic(), opts)
+    results = [run(st.step(OBS)) for _ in range(3)]
+    st.close()
+    assert results[1].fallback and "pace" not in results[1].timings_ms
+    assert results[2].timings_ms["pace"] < 20  # the mean is of the two quick steered steps only

@@ -1,10 +1,11 @@
-# GPU settings (replaces the base ConfigMap's file). The video backend registers as "hunyuan" in
-# services/worldmodel/factory.py when it lands; until then this overlay renders and validates but the
-# app cannot deploy its world model (tests/unit/deploy checks that this is the only missing backend).
+# GPU settings (replaces the base ConfigMap's file). The video backend is "hunyuan"
+# (services/worldmodel/factory.py; worldmodel.path a folder trained as in docs/worldmodel.md).
 steering:
   num_samples: 100
   num_candidates: 5
   deadline_s: 25.0
+  # Robots share the 8-GPU video pool closed loop: pacing keeps their phases spread (docs/deploy.md).
+  pace: true
 policy:
   backend: diffusion
   path: /models/policy

@@ -78,20 +78,22 @@ class OpenSessionResponse(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., effective_options: _Optional[_Union[SessionOptions, _Mapping]] = ..., limits: _Optional[_Union[SessionLimits, _Mapping]] = ..., action_horizon: _Optional[int] = ..., action_dim: _Optional[int] = ...) -> None: ...
 
 class StageTimings(_message.Message):
-    __slots__ = ("policy_ms", "fps_ms", "world_model_ms", "critic_ms", "total_ms", "queue_ms")
+    __slots__ = ("policy_ms", "fps_ms", "world_model_ms", "critic_ms", "total_ms", "queue_ms", "pace_ms")
     POLICY_MS_FIELD_NUMBER: _ClassVar[int]
     FPS_MS_FIELD_NUMBER: _ClassVar[int]
     WORLD_MODEL_MS_FIELD_NUMBER: _ClassVar[int]
     CRITIC_MS_FIELD_NUMBER: _ClassVar[int]
     TOTAL_MS_FIELD_NUMBER: _ClassVar[int]
     QUEUE_MS_FIELD_NUMBER: _ClassVar[int]
+    PACE_MS_FIELD_NUMBER: _ClassVar[int]
     policy_ms: float
     fps_ms: float
     world_model_ms: float
     critic_ms: float
     total_ms: float
     queue_ms: float
-    def __init__(self, policy_ms: _Optional[float] = ..., fps_ms: _Optional[float] = ..., world_model_ms: _Optional[float] = ..., critic_ms: _Optional[float] = ..., total_ms: _Optional[float] = ..., queue_ms: _Optional[float] = ...) -> None: ...
+    pace_ms: float
+    def __init__(self, policy_ms: _Optional[float] = ..., fps_ms: _Optional[float] = ..., world_model_ms: _Optional[float] = ..., critic_ms: _Optional[float] = ..., total_ms: _Optional[float] = ..., queue_ms: _Optional[float] = ..., pace_ms: _Optional[float] = ...) -> None: ...
 
 class SteeringDiagnostics(_message.Message):
     __slots__ = ("num_samples", "num_candidates", "candidate_indices", "votes", "pairwise")
