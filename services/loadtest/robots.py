@@ -35,6 +35,7 @@ class StepSample:
     fallback: bool = False
     reason: str = ""
     error: str = ""  # status code name of a failed request
+    robot: int = -1
 
 
 @dataclass
@@ -72,6 +73,11 @@ class PointResult:
             "steered_steps_per_s": round((len(ok) - fallbacks) / (self.window_s / time_scale), 4)
             if self.window_s else 0.0,
         }
+        # Every measured step, in start order: [robot, start (model s after the first), latency (model s),
+        # outcome: "" steered, else a fallback reason or a status code]. Limit cycles show up here.
+        t_first = self.samples[0].start if self.samples else 0.0
+        out["timeline"] = [[x.robot, round((x.start - t_first) / time_scale, 2), round(x.latency_s / time_scale, 3),
+                            x.error or ((x.reason or "fallback") if x.fallback else "")] for x in self.samples]
         out["passed"] = bool(
             ok and out["p99_s"] is not None and out["p99_s"] <= budget_s and out["failed"] == 0
             and out["fallback_rate"] is not None and out["fallback_rate"] <= max_fallback
@@ -111,9 +117,9 @@ def _robot(i: int, target: str, token: str, opts: dict[str, Any], scale: float, 
             t0 = time.monotonic()
             try:
                 chunk = client.step(obs, timeout=step_timeout_s)
-                sample = StepSample(t0, time.monotonic() - t0, chunk.fallback, chunk.fallback_reason)
+                sample = StepSample(t0, time.monotonic() - t0, chunk.fallback, chunk.fallback_reason, robot=i)
             except grpc.RpcError as exc:
-                sample = StepSample(t0, time.monotonic() - t0, error=exc.code().name)
+                sample = StepSample(t0, time.monotonic() - t0, error=exc.code().name, robot=i)
             if t_open <= t0 < t_end:
                 with lock:
                     out.append(sample)
