@@ -53,6 +53,11 @@ class CompactConfig:
     task_dim: int = 32
     norm_groups: int = 8
     eval_batch: int = 64  # compare() works in chunks of this many pairs (bounds memory)
+    # A pixel-difference stream: a small conv net on |b - a| at full resolution whose map joins the fused
+    # one. The encoder's features are compared only after a stride-4 patchify and normalisation; two
+    # frames a few pixels apart (a success and a failure early in an episode) differ there by little.
+    pixel_diff: bool = False
+    pixel_diff_widths: tuple[int, ...] = (16, 32)
 
     def to_dict(self) -> dict[str, Any]:
         return json.loads(json.dumps(asdict(self)))
@@ -60,7 +65,7 @@ class CompactConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> CompactConfig:
         d = dict(d)
-        for k in ("tasks", "widths", "strides"):
+        for k in ("tasks", "widths", "strides", "pixel_diff_widths"):
             if k in d:
                 d[k] = tuple(d[k])
         return cls(**d)
@@ -98,6 +103,18 @@ class CompactNet(nn.Module):
         self.mlp = nn.Sequential(nn.Linear(2 * hw + cfg.task_dim, hw), nn.ReLU(inplace=True), nn.Linear(hw, 1))
         nn.init.zeros_(self.film.weight)  # FiLM starts as the identity: conditioning is learned, not imposed
         nn.init.zeros_(self.film.bias)
+        self.pixdiff: nn.Module | None = None
+        if cfg.pixel_diff:
+            # Stride-2 convs, then a patchify conv to the fused map's size (total stride = the encoder's).
+            layers, c = [], 3
+            for w in cfg.pixel_diff_widths:
+                layers.append(_conv(c, w, 3, 2, cfg.norm_groups))
+                c = w
+            rest = int(np.prod(cfg.strides)) // 2 ** len(cfg.pixel_diff_widths)
+            if rest < 1:
+                raise ValueError("pixel_diff_widths has more stride-2 stages than the encoder's total stride")
+            layers.append(nn.Conv2d(c, hw, rest, rest, bias=False))
+            self.pixdiff = nn.Sequential(*layers)
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         return self.encoder(x)
@@ -118,10 +135,15 @@ class CompactNet(nn.Module):
         return feats, p, q
 
     def pair_logits(self, feats: torch.Tensor, p: torch.Tensor, q: torch.Tensor, ia: torch.Tensor,
-                    ib: torch.Tensor, emb: torch.Tensor) -> torch.Tensor:
-        """Logits of P(frame ib[i] better than frame ia[i]) from per-frame features; antisymmetric."""
+                    ib: torch.Tensor, emb: torch.Tensor, x: torch.Tensor | None = None) -> torch.Tensor:
+        """Logits of P(frame ib[i] better than frame ia[i]) from per-frame features (and, with the
+        pixel-difference stream, the normalised inputs ``x``); antisymmetric."""
         n = ia.shape[0]
         m = self.diff((feats[ib] - feats[ia]).abs())
+        if self.pixdiff is not None:
+            if x is None:
+                raise ValueError("this critic's pixel-difference stream needs the input frames")
+            m = m + self.pixdiff((x[ib] - x[ia]).abs())  # symmetric in (a, b), like M|d|
         # Rows [:n] are s(a, b) = P f(a) + Q f(b) + M|d|, rows [n:] are s(b, a) = P f(b) + Q f(a) + M|d|.
         s = self.score(torch.cat([p[ia], p[ib]]), torch.cat([q[ib], q[ia]]), torch.cat([m, m]), torch.cat([emb, emb]))
         return s[:n] - s[n:]
@@ -129,9 +151,10 @@ class CompactNet(nn.Module):
     def forward(self, xa: torch.Tensor, xb: torch.Tensor, task_ids: torch.Tensor) -> torch.Tensor:
         """Logit of P(b shows more progress than a); exactly antisymmetric in (xa, xb)."""
         n = xa.shape[0]
-        feats, p, q = self.features(torch.cat([xa, xb]))
+        x = torch.cat([xa, xb])
+        feats, p, q = self.features(x)
         ia = torch.arange(n)
-        return self.pair_logits(feats, p, q, ia, ia + n, self.task_emb(task_ids))
+        return self.pair_logits(feats, p, q, ia, ia + n, self.task_emb(task_ids), x)
 
 
 def to_input(frames: np.ndarray | torch.Tensor, resolution: int) -> torch.Tensor:
@@ -246,15 +269,16 @@ class CompactCritic:
         was_training = self.net.training
         self.net.eval()
         try:
-            parts = [self.net.features(to_input(frames[s : s + self.config.eval_batch], self.config.resolution))
-                     for s in range(0, k, self.config.eval_batch)]
-            feats, p, q = (torch.cat([x[j] for x in parts]) for j in range(3))
+            x = torch.cat([to_input(frames[s : s + self.config.eval_batch], self.config.resolution)
+                           for s in range(0, k, self.config.eval_batch)])
+            parts = [self.net.features(x[s : s + self.config.eval_batch]) for s in range(0, k, self.config.eval_batch)]
+            feats, p, q = (torch.cat([t[j] for t in parts]) for j in range(3))
             logits = np.empty(ia.size, dtype=np.float64)
             for s in range(0, ia.size, self.config.eval_batch):
                 a = torch.from_numpy(lo[s : s + self.config.eval_batch].astype(np.int64))
                 b = torch.from_numpy(hi[s : s + self.config.eval_batch].astype(np.int64))
                 emb = self.net.task_emb(torch.full((a.shape[0],), self.task_id(task), dtype=torch.long))
-                logits[s : s + a.shape[0]] = self.net.pair_logits(feats, p, q, a, b, emb).double().numpy()
+                logits[s : s + a.shape[0]] = self.net.pair_logits(feats, p, q, a, b, emb, x).double().numpy()
         finally:
             self.net.train(was_training)
         logits = np.where(swap, -logits, np.where(same, 0.0, logits))

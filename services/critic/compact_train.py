@@ -192,10 +192,11 @@ def train_compact(train: PairSet, val: PairSet | None, model: CompactConfig, cfg
             if val_idx is not None and (step % cfg.eval_every == 0 or step == cfg.max_steps):
                 acc = pairset_accuracy(critic, val, val_idx)
                 rec["val_acc"] = acc
-                if acc > best["val_acc"] + cfg.min_delta or best["state"] is None:
+                # Any gain keeps the better weights; only a gain above min_delta resets the patience.
+                if best["state"] is None or acc > best["val_acc"]:
+                    stale = 0 if best["state"] is None or acc > best["val_acc"] + cfg.min_delta else stale + 1
                     best = {"val_acc": acc, "step": step,
                             "state": {k: v.detach().clone() for k, v in net.state_dict().items()}}
-                    stale = 0
                 else:
                     stale += 1
             if rec:
@@ -234,6 +235,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ratio", type=float, default=1.0, help="#S-S : #S-F after balancing (<=0: off)")
     p.add_argument("--branch", action="store_true", help="also use branch pairs (episodes of kind 'branch')")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--patience", type=int, default=TrainConfig.patience,
+                   help="evaluations (every 100 steps) without a gain before early stopping")
+    p.add_argument("--pixel-diff", action="store_true",
+                   help="add the pixel-difference stream to the critic (CompactConfig.pixel_diff)")
     p.add_argument("--success-only", action="store_true",
                    help="the paper's ablation: train on success-success pairs only")
 
@@ -257,8 +262,8 @@ def run(args: argparse.Namespace, settings: Any = None) -> int:
     cache = FrameCache(store)
     train = PairSet(store, data.sets["train"], cache=cache)
     val = PairSet(store, data.sets["val"], cache=cache)
-    tcfg = TrainConfig(max_minutes=args.max_minutes, max_steps=args.max_steps, seed=args.seed)
-    mcfg = CompactConfig(tasks=data.train_tasks, resolution=args.resolution)
+    tcfg = TrainConfig(max_minutes=args.max_minutes, max_steps=args.max_steps, seed=args.seed, patience=args.patience)
+    mcfg = CompactConfig(tasks=data.train_tasks, resolution=args.resolution, pixel_diff=args.pixel_diff)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / SPLIT_FILE).write_text(data.split.to_json())

@@ -21,8 +21,9 @@ def _frames(n, size=32, seed=0):
     return np.random.default_rng(seed).integers(0, 256, (n, size, size, 3), dtype=np.uint8)
 
 
-def test_protocol_shape_and_exact_antisymmetry():
-    critic = CompactCritic.create(["bar-a", "bar-b"], seed=0, **SMALL)
+@pytest.mark.parametrize("pixel_diff", [False, True])
+def test_protocol_shape_and_exact_antisymmetry(pixel_diff):
+    critic = CompactCritic.create(["bar-a", "bar-b"], seed=0, **SMALL, pixel_diff=pixel_diff)
     assert isinstance(critic, Critic)
     a, b = _frames(7, seed=1), _frames(7, seed=2)
     for task in ("bar-a", "never-seen"):  # an unknown task falls back to <unk>, it does not raise
@@ -35,8 +36,9 @@ def test_protocol_shape_and_exact_antisymmetry():
     assert critic.compare("bar-a", a[:0], b[:0]).shape == (0,)
 
 
-def test_compare_set_matches_compare_and_is_antisymmetric():
-    critic = CompactCritic.create(["t"], seed=1, **SMALL)
+@pytest.mark.parametrize("pixel_diff", [False, True])
+def test_compare_set_matches_compare_and_is_antisymmetric(pixel_diff):
+    critic = CompactCritic.create(["t"], seed=1, **SMALL, pixel_diff=pixel_diff)
     assert isinstance(critic, IndexedCritic)
     frames = _frames(5, seed=9)
     frames[4] = frames[1]  # a duplicate frame at another index: still no preference
@@ -51,6 +53,13 @@ def test_compare_set_matches_compare_and_is_antisymmetric():
         critic.compare_set("t", frames, np.array([0]), np.array([5]))
 
 
+def test_pixel_diff_stream_changes_the_net_and_checks_its_strides():
+    plain, pd = (CompactCritic.create(["t"], seed=0, pixel_diff=v, **SMALL) for v in (False, True))
+    assert pd.num_parameters() > plain.num_parameters() and plain.net.pixdiff is None
+    with pytest.raises(ValueError, match="pixel_diff_widths"):
+        CompactCritic.create(["t"], pixel_diff=True, pixel_diff_widths=(8, 8, 8, 8), **SMALL)  # 16 > stride 8
+
+
 def test_input_validation_and_resize():
     critic = CompactCritic.create(["t"], **SMALL)
     with pytest.raises(ValueError):
@@ -61,8 +70,9 @@ def test_input_validation_and_resize():
     assert to_input(_frames(2, size=48), 32).shape == (2, 3, 32, 32)
 
 
-def test_save_load_exact(tmp_path):
-    critic = CompactCritic.create(["bar-a", "bar-b"], seed=3, **SMALL)
+@pytest.mark.parametrize("pixel_diff", [False, True])
+def test_save_load_exact(tmp_path, pixel_diff):
+    critic = CompactCritic.create(["bar-a", "bar-b"], seed=3, **SMALL, pixel_diff=pixel_diff)
     critic.save(tmp_path / "ck", extra={"note": "x"})
     assert sorted(p.name for p in (tmp_path / "ck").iterdir()) == [CONFIG_FILE, WEIGHTS_FILE]
     back = CompactCritic.load(tmp_path / "ck")
