@@ -26,10 +26,9 @@ OUT = REPO / "bench" / "results" / "critic_sf_difficulty.json"
 def main(argv: list[str] | None = None) -> int:
     from services.critic.compact import CompactCritic
     from services.critic.compact_train import SPLIT_FILE
-    from services.critic.evaluate import predict
+    from services.critic.evaluate import critic_data, predict
     from services.critic.pairs import SF
     from services.critic.pairset import PairSet
-    from services.critic.splits import ICSplit, PairConfig, build_critic_data
     from services.sim.dataset import EpisodeStore
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -45,8 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     if not split_file.is_file():
         print(f"critic_sf_difficulty: {split_file} missing (--critic must be a `critic train` output)", file=sys.stderr)
         return 2
-    data = build_critic_data(store, PairConfig.from_dict(critic.extra["pair_config"]),
-                             ICSplit.from_json(split_file.read_text()))
+    data = critic_data(store, critic, args.critic)
     sf = data.sets["test"].of_kind(SF)
     rng = np.random.default_rng(0)
     sf = sf.take(np.sort(rng.choice(len(sf), min(args.pairs, len(sf)), replace=False)))

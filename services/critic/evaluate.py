@@ -225,6 +225,18 @@ def plot_intervals(results: Mapping[str, Mapping[str, Any]], path: str | Path, f
     return out
 
 
+def critic_data(store: Any, critic: Any, checkpoint: str | Path) -> CriticData:
+    """The pair sets a trained critic is judged on: its own pair config and, when its checkpoint folder
+    has one, its IC split (so its test ICs are the ones it never trained on)."""
+    from services.critic.compact_train import SPLIT_FILE
+    from services.critic.splits import ICSplit, PairConfig, build_critic_data
+
+    pcfg = PairConfig.from_dict(critic.extra.get("pair_config", {"tasks": list(critic.tasks)}))
+    split_file = Path(checkpoint) / SPLIT_FILE
+    split = ICSplit.from_json(split_file.read_text()) if split_file.exists() else None
+    return build_critic_data(store, pcfg, split)
+
+
 def add_arguments(ap: argparse.ArgumentParser) -> None:
     ap.add_argument("--episodes", required=True)
     ap.add_argument("--critic", action="append", required=True, metavar="[NAME=]CKPT",
@@ -242,9 +254,7 @@ def run(args: argparse.Namespace, settings: Any = None) -> int:
     import sys
 
     from services.critic.compact import CompactCritic
-    from services.critic.compact_train import SPLIT_FILE
     from services.critic.named import parse_named
-    from services.critic.splits import ICSplit, PairConfig, build_critic_data
     from services.sim.dataset import EpisodeStore
 
     try:
@@ -255,10 +265,7 @@ def run(args: argparse.Namespace, settings: Any = None) -> int:
     store = EpisodeStore(args.episodes)
     critics = {name: CompactCritic.load(path) for name, path in named.items()}
     first_name, first = next(iter(critics.items()))
-    pcfg = PairConfig.from_dict(first.extra.get("pair_config", {"tasks": list(first.tasks)}))
-    split_file = Path(named[first_name]) / SPLIT_FILE
-    split = ICSplit.from_json(split_file.read_text()) if split_file.exists() else None
-    data = build_critic_data(store, pcfg, split)
+    data = critic_data(store, first, named[first_name])
     train_eps = sorted(set(data.sets["train"].ep_a.tolist()) | set(data.sets["train"].ep_b.tolist()))
     rows: dict[str, Any] = {**critics,
                             "pixel-from-start (zero-shot)": PixelProgressBaseline.fit(store, train_eps),
