@@ -13,6 +13,10 @@ Architecture (why each part is there):
   ``compare(a, b) + compare(b, a) == 1`` and position cannot carry a bias.
 * **Task vocabulary** saved in config.json; index 0 is ``<unk>``, trained by task dropout, so tasks never
   seen in training get a generic (task-agnostic) critic instead of an error.
+* **Camera views**: a frame may be n camera views side by side (``[h, n*h, 3]``, ``SimEnv``'s composite
+  camera specs). Each view becomes a ``resolution``-square tile of a ``R x n R`` input; the net is fully
+  convolutional up to its pooled head, so one architecture serves any n. The checkpoint records the
+  camera spec, the n it expects and the tiles it looks at (``views``); other frames are refused.
 
 Checkpoint: ``model.safetensors`` + ``config.json`` (no pickle). Training: ``services.critic.compact_train``.
 """
@@ -58,6 +62,12 @@ class CompactConfig:
     # frames a few pixels apart (a success and a failure early in an episode) differ there by little.
     pixel_diff: bool = False
     pixel_diff_widths: tuple[int, ...] = (16, 32)
+    # The frames it takes are ``frame_views`` camera views side by side, of camera spec ``camera`` ("" = not
+    # recorded); it looks at the tiles ``views`` (() = all), e.g. (0,) for a 1-view critic on the
+    # composite-frame episodes of a 2-view one. Old checkpoints lack these: one view, all of it.
+    camera: str = ""
+    frame_views: int = 1
+    views: tuple[int, ...] = ()
 
     def to_dict(self) -> dict[str, Any]:
         return json.loads(json.dumps(asdict(self)))
@@ -65,7 +75,7 @@ class CompactConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> CompactConfig:
         d = dict(d)
-        for k in ("tasks", "widths", "strides", "pixel_diff_widths"):
+        for k in ("tasks", "widths", "strides", "pixel_diff_widths", "views"):
             if k in d:
                 d[k] = tuple(d[k])
         return cls(**d)
@@ -73,6 +83,31 @@ class CompactConfig:
     def __post_init__(self) -> None:
         if len(self.widths) != len(self.strides) or not self.widths:
             raise ValueError(f"widths {self.widths} and strides {self.strides} must be non-empty, same length")
+        if self.frame_views < 1:
+            raise ValueError(f"frame_views must be >= 1, got {self.frame_views}")
+        if self.camera and len(self.camera.split("+")) != self.frame_views:
+            raise ValueError(f"camera {self.camera!r} has {len(self.camera.split('+'))} views, frame_views is "
+                             f"{self.frame_views}")
+        if len(set(self.views)) != len(self.views) or not all(0 <= v < self.frame_views for v in self.views):
+            raise ValueError(f"views {self.views} must be distinct tiles in [0, {self.frame_views})")
+
+    @property
+    def input_views(self) -> int:
+        return len(self.views) or self.frame_views
+
+    @property
+    def input_size(self) -> tuple[int, int]:
+        """(height, width) of the net's input: one ``resolution``-square tile per view it looks at."""
+        return self.resolution, self.resolution * self.input_views
+
+    @property
+    def map_size(self) -> tuple[int, int]:
+        """(height, width) of the unpooled feature map the head sees (8 x 8 per view at 128 px)."""
+        def out(n: int) -> int:
+            for st in self.strides:  # patchify (kernel = stride, no padding) or 3x3 with padding 1
+                n = n // st if st >= 4 else (n - 1) // st + 1
+            return n
+        return out(self.input_size[0]), out(self.input_size[1])
 
 
 def _conv(cin: int, cout: int, k: int, stride: int, groups: int) -> nn.Sequential:
@@ -157,18 +192,43 @@ class CompactNet(nn.Module):
         return self.pair_logits(feats, p, q, ia, ia + n, self.task_emb(task_ids), x)
 
 
-def to_input(frames: np.ndarray | torch.Tensor, resolution: int) -> torch.Tensor:
-    """uint8 ``[B, h, w, 3]`` -> normalised float ``[B, 3, R, R]``."""
+def frame_views(frames: np.ndarray | torch.Tensor) -> int:
+    """How many camera views side by side a ``[B, h, w, 3]`` batch holds: ``w // h`` (at least 1, so a
+    single non-square camera frame is one view)."""
+    h, w = frames.shape[1], frames.shape[2]
+    return max(1, w // h)
+
+
+def to_input(frames: np.ndarray | torch.Tensor, resolution: int, views: Sequence[int] = ()) -> torch.Tensor:
+    """uint8 ``[B, h, w, 3]`` of n = ``frame_views`` views side by side -> normalised float
+    ``[B, 3, R, R * n]``; ``views`` keeps only those tiles, in that order (then n = len(views))."""
     x = torch.as_tensor(np.asarray(frames) if not isinstance(frames, torch.Tensor) else frames)
+    n = frame_views(x)
+    tile = x.shape[2] // n
+    if views:
+        if not all(0 <= v < n for v in views):
+            raise ValueError(f"views {tuple(views)} out of range for frames of {n} view(s) ({tuple(x.shape)})")
+        x = torch.cat([x[:, :, v * tile : (v + 1) * tile] for v in views], dim=2)
+        n = len(views)
+    elif x.shape[2] != n * tile:
+        x = x[:, :, : n * tile]  # columns past the last whole view
     x = x.permute(0, 3, 1, 2).float().div_(255.0)
-    if x.shape[-2:] != (resolution, resolution):
+    if n == 1:
+        if x.shape[-2:] != (resolution, resolution):
+            x = F.interpolate(x, size=(resolution, resolution), mode="bilinear", antialias=True, align_corners=False)
+    elif x.shape[-2:] != (resolution, resolution * n):
+        # Each view is resized on its own (as a batch of tiles): a whole-frame resize would blur
+        # neighbouring views into each other at the seams.
+        b, c, h, w = x.shape
+        x = x.reshape(b, c, h, n, w // n).permute(0, 3, 1, 2, 4).reshape(b * n, c, h, w // n)
         x = F.interpolate(x, size=(resolution, resolution), mode="bilinear", antialias=True, align_corners=False)
+        x = x.reshape(b, n, c, resolution, resolution).permute(0, 2, 3, 1, 4).reshape(b, c, resolution, n * resolution)
     return x.sub_(_MEAN).div_(_STD)
 
 
 def _check_frames(frames_a: np.ndarray, frames_b: np.ndarray) -> None:
     for name, f in (("frames_a", frames_a), ("frames_b", frames_b)):
-        if not isinstance(f, np.ndarray) or f.dtype != np.uint8 or f.ndim != 4 or f.shape[-1] != 3:
+        if not isinstance(f, np.ndarray) or f.dtype != np.uint8 or f.ndim != 4 or f.shape[-1] != 3 or 0 in f.shape[1:3]:
             raise ValueError(f"{name} must be uint8 [B, h, w, 3], got {getattr(f, 'dtype', type(f))} "
                              f"{getattr(f, 'shape', '')}")
     if frames_a.shape != frames_b.shape:
@@ -214,9 +274,34 @@ class CompactCritic:
     def task_ids(self, tasks: Sequence[str]) -> torch.Tensor:
         return torch.tensor([self.task_id(t) for t in tasks], dtype=torch.long)
 
+    def check_views(self, frames: np.ndarray) -> None:
+        """Refuses frames with another number of camera views than the checkpoint's: resized to its input
+        they would be a squashed, meaningless picture, and the critic would still answer."""
+        got, want = frame_views(frames), self.config.frame_views
+        if got != want:
+            cam = f" of camera {self.config.camera!r}" if self.config.camera else ""
+            raise ValueError(f"this critic expects frames{cam} with {want} camera view(s) side by side "
+                             f"([h, {want}*h, 3]), got {frames.shape[1]}x{frames.shape[2]} frames ({got} view(s)); "
+                             "the world model's camera (worldmodel.camera) must match the critic checkpoint's")
+
+    def check_camera(self, camera: str) -> None:
+        """Refuses a world model camera spec this critic was not trained for (another number of views, or
+        other cameras than the recorded ones): at startup, instead of every step failing on its frames."""
+        cfg, views = self.config, len(camera.split("+"))
+        if views != cfg.frame_views or (cfg.camera and camera != cfg.camera):
+            trained = repr(cfg.camera) if cfg.camera else "an unrecorded camera"
+            raise ValueError(f"the critic was trained on {trained} ({cfg.frame_views} view(s)), the frames come "
+                             f"from camera {camera!r} ({views} view(s)): set worldmodel.camera to match")
+
+    def inputs(self, frames: np.ndarray) -> torch.Tensor:
+        """uint8 frames -> the net's input: checked views, the checkpoint's tiles, normalised."""
+        self.check_views(frames)
+        return to_input(frames, self.config.resolution, self.config.views)
+
     @torch.no_grad()
     def compare(self, task: str, frames_a: np.ndarray, frames_b: np.ndarray) -> np.ndarray:
         _check_frames(frames_a, frames_b)
+        self.check_views(frames_a)
         n = frames_a.shape[0]
         if n == 0:
             return np.zeros(0, dtype=np.float64)
@@ -239,7 +324,7 @@ class CompactCritic:
             for s in range(0, n, self.config.eval_batch):
                 a, b = lo[s : s + self.config.eval_batch], hi[s : s + self.config.eval_batch]
                 ids = torch.full((a.shape[0],), self.task_id(task), dtype=torch.long)
-                logit = self.net(to_input(a, self.config.resolution), to_input(b, self.config.resolution), ids)
+                logit = self.net(self.inputs(a), self.inputs(b), ids)
                 logits[s : s + a.shape[0]] = logit.double().numpy()
         finally:
             self.net.train(was_training)
@@ -251,9 +336,11 @@ class CompactCritic:
         """``IndexedCritic``: P(frames[b_idx[p]] better than frames[a_idx[p]]) for P pairs of K frames.
         Each frame is encoded once (the steering loop's C(K,2) pairs need K encodings, not K(K-1)).
         Pairs run in canonical order (lower index first), so swapping a and b gives exactly 1 - p."""
-        if not isinstance(frames, np.ndarray) or frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[-1] != 3:
+        if (not isinstance(frames, np.ndarray) or frames.dtype != np.uint8 or frames.ndim != 4
+                or frames.shape[-1] != 3 or 0 in frames.shape[1:3]):
             raise ValueError(f"frames must be uint8 [K, h, w, 3], got {getattr(frames, 'dtype', type(frames))} "
                              f"{getattr(frames, 'shape', '')}")
+        self.check_views(frames)
         ia, ib = np.asarray(a_idx).reshape(-1), np.asarray(b_idx).reshape(-1)
         k = frames.shape[0]
         if ia.shape != ib.shape or not (np.issubdtype(ia.dtype, np.integer) and np.issubdtype(ib.dtype, np.integer)):
@@ -269,7 +356,7 @@ class CompactCritic:
         was_training = self.net.training
         self.net.eval()
         try:
-            x = torch.cat([to_input(frames[s : s + self.config.eval_batch], self.config.resolution)
+            x = torch.cat([self.inputs(frames[s : s + self.config.eval_batch])
                            for s in range(0, k, self.config.eval_batch)])
             parts = [self.net.features(x[s : s + self.config.eval_batch]) for s in range(0, k, self.config.eval_batch)]
             feats, p, q = (torch.cat([t[j] for t in parts]) for j in range(3))

@@ -6,7 +6,9 @@ steps, ``val_acc`` every ``eval_every``). Determinism: same pairs + configs + se
 long as the run ends by ``max_steps`` / early stopping rather than by the clock (``max_minutes`` also
 shortens the cosine schedule when the run falls behind it, so a clock-bound run depends on speed).
 
-CLI: ``python -m services.critic.compact_train --episodes DIR --out DIR [--max-minutes 9]``.
+CLI: ``python -m services.critic.compact_train --episodes DIR --out DIR [--max-minutes 9] [--views 0]``.
+The checkpoint records the camera spec of the episodes' frames and how many views they hold; ``--views``
+trains on some of those views only (e.g. the corner tile of ``corner+gripperPOV`` episodes).
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
 
-from services.critic.compact import CompactConfig, CompactCritic, CompactNet, to_input
+from services.critic.compact import CompactConfig, CompactCritic, CompactNet, frame_views
 from services.critic.pairset import FrameCache, PairSet
 
 LOG_FILE = "train_log.jsonl"
@@ -36,7 +38,8 @@ SPLIT_FILE = "split.json"
 @dataclass(frozen=True)
 class AugmentConfig:
     """Applied identically to both frames of a pair: the camera is fixed, so an independent shift or
-    colour change would be a difference larger than the fine ones the critic must learn to see."""
+    colour change would be a difference larger than the fine ones the critic must learn to see. In a
+    frame of several square views each view is shifted (the same way) within its own tile."""
 
     shift_frac: float = 0.04  # random translation up to this fraction of the side (replicate padding)
     brightness: float = 0.2
@@ -80,7 +83,10 @@ def augment_pair(xa: torch.Tensor, xb: torch.Tensor, cfg: AugmentConfig, gen: to
         dx = torch.randint(-pad, pad + 1, (n,), generator=gen).repeat(2)
         c = x.shape[1]
         iy = (torch.arange(h)[None, :] + dy[:, None]).clamp_(0, h - 1)
-        ix = (torch.arange(w)[None, :] + dx[:, None]).clamp_(0, w - 1)
+        # Edges replicate within each view: a shift must not pull a neighbouring view's pixels across a seam.
+        tile = h if w % h == 0 else w
+        col = torch.arange(w)
+        ix = ((col % tile)[None, :] + dx[:, None]).clamp_(0, tile - 1) + (col - col % tile)[None, :]
         x = x.gather(2, iy[:, None, :, None].expand(2 * n, c, h, w))
         x = x.gather(3, ix[:, None, None, :].expand(2 * n, c, h, w))
 
@@ -107,13 +113,13 @@ def pairset_accuracy(critic: CompactCritic, data: PairSet, idx: np.ndarray | Non
                      batch_size: int = 64) -> float:
     """Accuracy of ``critic`` on (a subset of) ``data`` with per-pair task ids (mixed-task batches)."""
     idx = np.arange(len(data)) if idx is None else idx
-    net, res = critic.net, critic.config.resolution
+    net = critic.net
     was = net.training
     net.eval()
     logits = []
     for s in range(0, len(idx), batch_size):
         a, b, _, tasks = data.batch(idx[s : s + batch_size])
-        logits.append(net(to_input(a, res), to_input(b, res), critic.task_ids(tasks)).numpy())
+        logits.append(net(critic.inputs(a), critic.inputs(b), critic.task_ids(tasks)).numpy())
     net.train(was)
     return _accuracy(np.concatenate(logits) if logits else np.zeros(0), data.labels[idx].astype(np.float64))
 
@@ -168,7 +174,7 @@ def train_compact(train: PairSet, val: PairSet | None, model: CompactConfig, cfg
             ids = critic.task_ids(tasks)
             if cfg.task_dropout > 0:
                 ids = torch.where(torch.rand(len(ids), generator=gen) < cfg.task_dropout, 0, ids)
-            xa, xb = to_input(a, model.resolution), to_input(b, model.resolution)
+            xa, xb = critic.inputs(a), critic.inputs(b)
             if cfg.augment is not None:
                 xa, xb = augment_pair(xa, xb, cfg.augment, gen)
             for g in opt.param_groups:
@@ -241,6 +247,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="add the pixel-difference stream to the critic (CompactConfig.pixel_diff)")
     p.add_argument("--success-only", action="store_true",
                    help="the paper's ablation: train on success-success pairs only")
+    p.add_argument("--views", nargs="+", type=int, default=None, metavar="I",
+                   help="train on these views of multi-camera frames only, e.g. 0 = the first camera of "
+                        "'corner+gripperPOV' (default: all)")
+
+
+def store_camera(store: Any) -> tuple[str, int]:
+    """The camera spec (from the episodes' meta; "" when not recorded) and the number of views side by
+    side of a store's frames (from the first episode that has any)."""
+    for i, m in enumerate(store):
+        if m.n_frames:
+            views = frame_views(store.read_array(i, "frames")[:1])
+            camera = str(m.meta.get("camera", ""))
+            if camera and len(camera.split("+")) != views:
+                raise ValueError(f"episode {i}: camera {camera!r} but its frames hold {views} view(s)")
+            return camera, views
+    return "", 1
 
 
 def run(args: argparse.Namespace, settings: Any = None) -> int:
@@ -263,7 +285,9 @@ def run(args: argparse.Namespace, settings: Any = None) -> int:
     train = PairSet(store, data.sets["train"], cache=cache)
     val = PairSet(store, data.sets["val"], cache=cache)
     tcfg = TrainConfig(max_minutes=args.max_minutes, max_steps=args.max_steps, seed=args.seed, patience=args.patience)
-    mcfg = CompactConfig(tasks=data.train_tasks, resolution=args.resolution, pixel_diff=args.pixel_diff)
+    camera, n_views = store_camera(store)
+    mcfg = CompactConfig(tasks=data.train_tasks, resolution=args.resolution, pixel_diff=args.pixel_diff,
+                         camera=camera, frame_views=n_views, views=tuple(args.views or ()))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / SPLIT_FILE).write_text(data.split.to_json())

@@ -148,7 +148,14 @@ class CriticService:
             if arr.shape[:2] != (h, w):
                 raise FieldError(loc, f"is {arr.shape[1]}x{arr.shape[0]}; all images must have the size of "
                                       f"the first ({w}x{h})")
-        return np.stack(out)
+        frames = np.stack(out)
+        check = getattr(self.critic, "check_views", None)  # a wrong number of camera views is the client's error
+        if check is not None:
+            try:
+                check(frames)
+            except ValueError as exc:
+                raise FieldError(images[0][1], str(exc)) from None
+        return frames
 
     async def _decode(self, images: list[tuple[ImageIn, Loc]]) -> np.ndarray:
         return await asyncio.to_thread(self._decode_all, images)  # PNG/JPEG decoding off the event loop

@@ -19,6 +19,10 @@ well below; pass ``max_path_length`` to lift the limit for longer experiments.
 Threads: the first ``render()`` creates the GL context, which belongs to the calling thread; renders
 from another thread come back silently black, so they raise here instead. Create and use a ``SimEnv``
 in one thread (the world-model pool does this per worker process).
+
+Cameras: ``camera`` is a spec, one Meta-World camera name (``"corner"``) or several joined by ``+``
+(``"corner+gripperPOV"``). A composite spec renders each camera at ``size x size`` and returns the
+tiles side by side, ``[size, n * size, 3]``, in the spec's order.
 """
 
 from __future__ import annotations
@@ -76,11 +80,20 @@ def is_corner_camera(camera: str) -> bool:
     return camera.startswith("corner")
 
 
+def camera_names(spec: str) -> tuple[str, ...]:
+    """``"corner+gripperPOV"`` -> ``("corner", "gripperPOV")``; the names are checked against the model
+    when a ``SimEnv`` is built."""
+    names = tuple(spec.split("+"))
+    if not all(names):
+        raise ValueError(f"camera spec {spec!r} has an empty camera name (expected e.g. 'corner+gripperPOV')")
+    return names
+
+
 class SimEnv:
     """A raw ``metaworld.MT1`` env (no gymnasium wrappers) with every ``reset()`` at initial condition ``ic``.
 
-    ``flip`` rotates frames by 180 degrees; by default only for the ``corner*`` cameras, which render
-    upside down in Meta-World.
+    ``flip`` rotates frames (each tile of a composite frame) by 180 degrees; by default only for the
+    ``corner*`` cameras, which render upside down in Meta-World.
     """
 
     def __init__(
@@ -96,8 +109,21 @@ class SimEnv:
         mt_task = metaworld_task(task, ic)
         cls = benchmark(task, split_ic(ic)[0]).train_classes[task]
         self.task, self.ic, self.camera, self.size = task, int(ic), camera, int(size)
-        self.flip = is_corner_camera(camera) if flip is None else bool(flip)
-        self._env = cls(render_mode="rgb_array", width=self.size, height=self.size, camera_name=camera)
+        self.cameras = camera_names(camera)
+        self._flips = tuple(is_corner_camera(c) if flip is None else bool(flip) for c in self.cameras)
+        self.flip = self._flips[0]
+        self._env = cls(render_mode="rgb_array", width=self.size, height=self.size, camera_name=self.cameras[0])
+        model = self._env.model
+        valid = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam)]
+        bad = [c for c in self.cameras if c not in valid]
+        if bad:
+            # An unknown name would silently render gymnasium's free camera instead.
+            self._env.close()
+            raise ValueError(f"unknown camera {bad[0]!r} in camera spec {camera!r}; "
+                             f"valid cameras: {', '.join(valid)} (join several with '+')")
+        # Every camera renders through the one offscreen viewer, switching the renderer's camera id between
+        # renders: no second GL context or buffers, and the shadow/multisampling settings below hold for all.
+        self._camera_ids = tuple(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, c) for c in self.cameras)
         # Shadows and multisampling dominate render time (~100 ms -> ~12-15 ms a frame); they must be
         # off before the first render creates the GL buffers. Toggling mjRND_SHADOW later blackens frames.
         self._env.model.vis.quality.shadowsize = 0
@@ -118,6 +144,10 @@ class SimEnv:
         self._env.set_task(metaworld_task(self.task, ic))
         self.ic = int(ic)
         self._was_reset = False
+
+    @property
+    def frame_shape(self) -> tuple[int, int, int]:
+        return (self.size, len(self.cameras) * self.size, 3)
 
     @property
     def raw(self) -> Any:
@@ -157,10 +187,24 @@ class SimEnv:
                 "SimEnv.render() called from a thread other than the one that first rendered: "
                 "the MuJoCo GL context belongs to that thread and the frame would be black"
             )
-        frame = self._env.render()
-        if self.flip:
-            frame = frame[::-1, ::-1]
-        return np.ascontiguousarray(frame, dtype=np.uint8)
+        viewer = self._env.mujoco_renderer.viewer
+        if viewer is not None:
+            # Each env has its own GL context, and MuJoCo draws with whichever is current in this thread:
+            # after another env rendered there, this scene came out with that model's meshes (garbage), and
+            # after another env closed, black. Gymnasium switches contexts only between its own viewers.
+            viewer.make_context_current()
+        if len(self._camera_ids) == 1:
+            frame = self._env.render()
+            if self.flip:
+                frame = frame[::-1, ::-1]
+            return np.ascontiguousarray(frame, dtype=np.uint8)
+        renderer = self._env.mujoco_renderer
+        tiles = []
+        for cam_id, flip in zip(self._camera_ids, self._flips, strict=True):
+            renderer.camera_id = cam_id
+            tile = self._env.render()
+            tiles.append(tile[::-1, ::-1] if flip else tile)
+        return np.concatenate(tiles, axis=1).astype(np.uint8, copy=False)
 
     def snapshot(self) -> np.ndarray:
         env = self._env

@@ -85,7 +85,7 @@ class EnvCache:
 def rollout_chunks(cache: EnvCache, task: str, ic: int, snapshot: np.ndarray, chunks: np.ndarray) -> tuple:
     env = cache.get(task, ic)
     k = chunks.shape[0]
-    frames = np.empty((k, env.size, env.size, 3), np.uint8)
+    frames = np.empty((k, *env.frame_shape), np.uint8)
     success = np.zeros(k, np.bool_)
     reward = np.zeros(k, np.float32)
     for i in range(k):

@@ -89,8 +89,7 @@ class EpisodeRecorder:
         extras: Mapping[str, np.ndarray] | None = None,
         meta: Mapping[str, Any] | None = None,
     ) -> Episode:
-        size = self.env.size
-        frames = np.stack(self._frames) if self._frames else np.zeros((0, size, size, 3), np.uint8)
+        frames = np.stack(self._frames) if self._frames else np.zeros((0, *self.env.frame_shape), np.uint8)
         return Episode(
             task=self.env.task,
             ic=self.env.ic,
@@ -104,7 +103,8 @@ class EpisodeRecorder:
             frame_steps=np.asarray(self._frame_steps, dtype=np.int32),
             frame_stride=self.frame_stride,
             extras=dict(extras or {}),
-            meta=dict(meta or {}),
+            # The camera spec says what the frames' tiles are (a critic checkpoint records it from here).
+            meta={"camera": self.env.camera, **(meta or {})},
         )
 
 

@@ -103,6 +103,8 @@ def _init(spec: RunSpec) -> None:
         from services.critic.factory import make_critic
 
         _W["critic"] = make_critic(spec.critic_backend, spec.critic_path)
+        if hasattr(_W["critic"], "check_camera"):  # a camera mismatch fails here, not as per-step fallbacks
+            _W["critic"].check_camera(spec.camera)
     _init_writer(spec)
 
 

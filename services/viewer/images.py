@@ -29,9 +29,12 @@ def img_tag(frame: np.ndarray | None, alt: str, fmt: str = "png", css: str = "fr
     if frame is None:
         box = f"width:{size}px;height:{size}px"
         return f'<div class="{css} missing" style="{box}">{html.escape(alt)}: not recorded</div>'
+    h, w = frame.shape[:2]
+    # ``size`` is the height: a composite frame of n camera views shows n square tiles, not a squashed one.
+    width = max(1, round(size * w / h))
     return (
         f'<img class="{css}" src="{data_uri(frame, fmt)}" alt="{html.escape(alt)}" '
-        f'title="{html.escape(alt)}" width="{size}" height="{size}">'
+        f'title="{html.escape(alt)}" width="{width}" height="{size}">'
     )
 
 

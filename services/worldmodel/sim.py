@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from services.common.types import Observation
-from services.sim.env import read_snapshot_header
+from services.sim.env import camera_names, read_snapshot_header
 from services.sim.pool import ChunkOutcomes, EnvPool
 
 SIM_STATE_KEY = "sim_state"
@@ -35,6 +35,7 @@ class SimWorldModel:
         max_path_length: int | None = None,
         timeout_s: float = 120.0,
     ) -> None:
+        camera_names(camera)  # a malformed spec fails here, not later in a worker
         self.camera, self.size = camera, int(size)
         self._pool = EnvPool(
             workers,
@@ -50,7 +51,8 @@ class SimWorldModel:
         return self._pool.workers
 
     def predict(self, obs: Observation, candidates: np.ndarray) -> np.ndarray:
-        """Terminal frames ``[K, size, size, 3]`` uint8, one per candidate chunk."""
+        """Terminal frames ``[K, size, n * size, 3]`` uint8 (n cameras in the ``camera`` spec), one per
+        candidate chunk."""
         return self.predict_outcomes(obs, candidates).frames
 
     def predict_outcomes(self, obs: Observation, candidates: np.ndarray) -> ChunkOutcomes:

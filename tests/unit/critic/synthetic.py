@@ -8,6 +8,8 @@ and by a single pixel at t = 1: a fine difference). ICs differ in bar row and ba
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from services.sim.dataset import Episode, EpisodeStore, EpisodeWriter
@@ -79,3 +81,12 @@ def bar_store(path, tasks=("bar-a", "bar-b"), n_ics: int = 10, n_succ: int = 2, 
             for s in range(n_fail):
                 eps.append(make_episode(task, ic, 100 + s, 14, False, task_index=k, size=size))
     return write_store(path, eps)
+
+
+def two_view_store(path, camera: str = "corner+gripperPOV", **kw) -> EpisodeStore:
+    """``bar_store``'s episodes with 2-view frames ``[h, 2h, 3]``, as a composite camera spec records
+    them: the bar frame, then the same frame upside down (a second camera seeing the same progress)."""
+    eps = [dataclasses.replace(ep, frames=np.concatenate([ep.frames, ep.frames[:, ::-1, ::-1]], axis=2),
+                               meta={**ep.meta, "camera": camera}, file="")
+           for ep in bar_store(path / "one-view", **kw).episodes()]
+    return write_store(path / "two-view", eps)

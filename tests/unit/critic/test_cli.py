@@ -8,7 +8,7 @@ import pytest
 
 from services.cli import main
 
-from .synthetic import bar_store
+from .synthetic import bar_store, two_view_store
 
 KEYS = {"overall", "ss", "sf", "fine", "coarse", "ood", "unseen_tasks"}
 
@@ -45,3 +45,19 @@ def test_eval_names_a_bad_critic_argument(store_dir, tmp_path, capsys):
     assert main(["critic", "eval", "--episodes", str(store_dir), "--critic", f"x={tmp_path}",
                  "--out", str(tmp_path)]) == 2
     assert "--critic x: no checkpoint" in capsys.readouterr().err
+
+
+def test_one_and_two_view_critics_on_the_same_composite_episodes(tmp_path):
+    store = two_view_store(tmp_path / "data", n_ics=6)
+    common = ["--episodes", str(store.path), "--tasks", "bar-a", "--resolution", "16", "--max-steps", "2"]
+    both, left = tmp_path / "both", tmp_path / "left"
+    assert main(["critic", "train", *common, "--out", str(both)]) == 0
+    assert main(["critic", "train", *common, "--out", str(left), "--views", "0"]) == 0
+    for ck, views in ((both, []), (left, [0])):
+        model = json.loads((ck / "config.json").read_text())["model"]
+        assert (model["camera"], model["frame_views"], model["views"]) == ("corner+gripperPOV", 2, views)
+    summary = tmp_path / "eval.json"
+    assert main(["critic", "eval", "--episodes", str(store.path), "--critic", f"both={both}",
+                 "--critic", f"left={left}", "--out", str(tmp_path / "eval"), "--summary", str(summary)]) == 0
+    res = json.loads(summary.read_text())
+    assert res["both"]["overall"] is not None and res["left"]["overall"] is not None

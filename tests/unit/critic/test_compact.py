@@ -1,5 +1,6 @@
 """Compact critic: protocol, exact antisymmetry, checkpoint round trip, training on the bar task."""
 
+import dataclasses
 import json
 import time
 
@@ -7,7 +8,15 @@ import numpy as np
 import pytest
 import torch
 
-from services.critic.compact import CONFIG_FILE, WEIGHTS_FILE, CompactConfig, CompactCritic, to_input
+from services.common.settings import DEFAULT_ASSETS
+from services.critic.compact import (
+    CONFIG_FILE,
+    WEIGHTS_FILE,
+    CompactConfig,
+    CompactCritic,
+    CompactNet,
+    to_input,
+)
 from services.critic.compact_train import LOG_FILE, AugmentConfig, TrainConfig, augment_pair, train_compact
 from services.critic.interface import Critic, IndexedCritic
 from services.critic.pairset import FrameCache, PairSet
@@ -17,8 +26,8 @@ torch.set_num_threads(1)
 SMALL = dict(resolution=32, widths=(16, 32, 32), strides=(2, 2, 2), head_width=32, task_dim=8)
 
 
-def _frames(n, size=32, seed=0):
-    return np.random.default_rng(seed).integers(0, 256, (n, size, size, 3), dtype=np.uint8)
+def _frames(n, size=32, seed=0, views=1):
+    return np.random.default_rng(seed).integers(0, 256, (n, size, views * size, 3), dtype=np.uint8)
 
 
 @pytest.mark.parametrize("pixel_diff", [False, True])
@@ -138,3 +147,123 @@ def test_short_training_learns_the_bar_task(bars, tmp_path):
     assert {"loss", "train_acc", "lr"} <= set(log[0])
     back = CompactCritic.load(tmp_path / "ck")  # the saved checkpoint is the best one, reloadable
     assert back.extra["best_val_acc"] == critic.extra["best_val_acc"]
+
+
+# ---- multi-camera (composite) frames ------------------------------------------------------------------
+TWO = dict(camera="corner+gripperPOV", frame_views=2)
+
+
+@pytest.mark.parametrize("pixel_diff", [False, True])
+def test_two_view_frames_run_on_a_wider_map(pixel_diff):
+    critic = CompactCritic.create(["t"], seed=0, **SMALL, **TWO, pixel_diff=pixel_diff)
+    frames = _frames(5, views=2, seed=3)
+    x = critic.inputs(frames)
+    assert x.shape == (5, 3, 32, 64) and critic.config.input_size == (32, 64)
+    assert tuple(critic.net.encode(x).shape[-2:]) == critic.config.map_size == (4, 8)
+    assert CompactConfig().map_size == (8, 8) and CompactConfig(frame_views=2).map_size == (8, 16)
+    a, b = np.array([0, 1, 2, 3]), np.array([1, 2, 4, 0])
+    p = critic.compare_set("t", frames, a, b)
+    np.testing.assert_allclose(p, critic.compare("t", frames[a], frames[b]), atol=1e-6)
+    np.testing.assert_allclose(p + critic.compare_set("t", frames, b, a), 1.0, rtol=0, atol=1e-12)
+    big = _frames(2, size=48, views=2, seed=4)  # each view is resized to its own 32 x 32 tile
+    assert critic.inputs(big).shape == (2, 3, 32, 64)
+    assert torch.equal(to_input(big, 32)[..., 32:], to_input(big[:, :, 48:], 32))
+
+
+def test_view_cropping():
+    frames = _frames(3, views=2, seed=5)
+    left, right = frames[:, :, :32], frames[:, :, 32:]
+    assert torch.equal(to_input(frames, 32, views=(0,)), to_input(left, 32))
+    assert torch.equal(to_input(frames, 32, views=(1, 0)), to_input(np.concatenate([right, left], axis=2), 32))
+    with pytest.raises(ValueError, match="out of range"):
+        to_input(frames, 32, views=(2,))
+    # Same weights (the net does not depend on the views): a views=(0,) critic on 2-view frames is the
+    # 1-view critic on their left tiles, whatever the right tiles show.
+    one = CompactCritic.create(["t"], seed=2, **SMALL)
+    crop = CompactCritic.create(["t"], seed=2, **SMALL, **TWO, views=(0,))
+    other = _frames(3, views=2, seed=6)
+    other[:, :, 32:] = 0
+    p = crop.compare("t", frames, other)
+    assert np.array_equal(p, one.compare("t", left, other[:, :, :32]))
+    assert np.array_equal(crop.compare_set("t", frames, np.array([0]), np.array([2])),
+                          one.compare_set("t", left, np.array([0]), np.array([2])))
+    assert crop.config.input_size == (32, 32)
+
+
+def test_frames_with_another_number_of_views_are_refused():
+    one = CompactCritic.create(["t"], **SMALL)
+    two = CompactCritic.create(["t"], **SMALL, **TWO)
+    with pytest.raises(ValueError, match="1 camera view"):
+        one.compare("t", _frames(2, views=2), _frames(2, views=2, seed=1))
+    with pytest.raises(ValueError, match="'corner\\+gripperPOV' with 2 camera view"):
+        two.compare_set("t", _frames(3), np.array([0]), np.array([1]))
+    assert one.compare("t", _frames(2, size=48)[:, :40], _frames(2, size=48, seed=1)[:, :40]).shape == (2,)
+    one.check_camera("corner")  # an unrecorded 1-view camera: any single camera
+    two.check_camera("corner+gripperPOV")
+    for critic, camera in ((one, "corner+gripperPOV"), (two, "corner"), (two, "corner+behindGripper")):
+        with pytest.raises(ValueError, match="set worldmodel.camera"):
+            critic.check_camera(camera)
+    for bad in (dict(frame_views=0), dict(camera="a+b"), dict(frame_views=2, views=(2,)),
+                dict(frame_views=2, views=(0, 0))):
+        with pytest.raises(ValueError):
+            CompactConfig(**bad)
+
+
+def test_two_view_augmentation_keeps_views_apart():
+    x = torch.cat([torch.zeros(4, 3, 16, 16), torch.ones(4, 3, 16, 16)], dim=3)
+    xa, xb = augment_pair(x, x.clone(), AugmentConfig(shift_frac=0.25, brightness=0, contrast=0, saturation=0),
+                          torch.Generator().manual_seed(0))
+    assert torch.equal(xa, xb) and torch.equal(xa, x)  # shifted within each (constant) tile: nothing leaks
+
+
+@pytest.mark.parametrize("pixel_diff", [False, True])
+def test_save_load_records_camera_and_views(tmp_path, pixel_diff):
+    critic = CompactCritic.create(["t"], seed=4, **SMALL, **TWO, views=(1,), pixel_diff=pixel_diff)
+    critic.save(tmp_path / "ck")
+    model = json.loads((tmp_path / "ck" / CONFIG_FILE).read_text())["model"]
+    assert (model["camera"], model["frame_views"], model["views"]) == ("corner+gripperPOV", 2, [1])
+    back = CompactCritic.load(tmp_path / "ck")
+    assert back.config == critic.config and back.config.views == (1,)
+    a, b = _frames(4, views=2, seed=7), _frames(4, views=2, seed=8)
+    assert np.array_equal(back.compare("t", a, b), critic.compare("t", a, b))
+
+
+def test_a_checkpoint_from_before_views_loads_as_one_view(tmp_path):
+    critic = CompactCritic.create(["t"], seed=5, **SMALL)
+    critic.save(tmp_path / "ck")
+    meta = json.loads((tmp_path / "ck" / CONFIG_FILE).read_text())
+    for k in ("camera", "frame_views", "views"):
+        del meta["model"][k]
+    (tmp_path / "ck" / CONFIG_FILE).write_text(json.dumps(meta))
+    back = CompactCritic.load(tmp_path / "ck")
+    assert back.config == critic.config and back.config.frame_views == 1
+    a, b = _frames(4, seed=9), _frames(4, seed=10)
+    assert np.array_equal(back.compare("t", a, b), critic.compare("t", a, b))
+
+
+def _input_before_views(frames, resolution):
+    # to_input as it was before camera views existed: the reference the embedded critic must still match.
+    x = torch.as_tensor(frames).permute(0, 3, 1, 2).float().div_(255.0)
+    if x.shape[-2:] != (resolution, resolution):
+        x = torch.nn.functional.interpolate(x, size=(resolution, resolution), mode="bilinear", antialias=True,
+                                            align_corners=False)
+    return x.sub_(0.5).div_(0.25)
+
+
+def test_embedded_critic_is_unchanged_and_matches_its_cropped_two_view_self():
+    critic = CompactCritic.load(DEFAULT_ASSETS / "critic")
+    cfg = critic.config
+    assert (cfg.camera, cfg.frame_views, cfg.views, cfg.map_size) == ("", 1, (), (8, 8))
+    task = cfg.tasks[0]
+    for size in (128, 96):
+        a, b = _frames(3, size=size, seed=11), _frames(3, size=size, seed=12)
+        a[:, 0, 0, 0], b[:, 0, 0, 0] = 0, 255  # a < b bytewise: compare runs (a, b) unswapped (see compact.py)
+        with torch.no_grad():
+            logits = critic.net(_input_before_views(a, 128), _input_before_views(b, 128),
+                                critic.task_ids([task] * 3)).double().numpy()
+        assert np.array_equal(critic.compare(task, a, b), 1.0 / (1.0 + np.exp(-logits)))
+    net = CompactNet(dataclasses.replace(cfg, **TWO, views=(0,)))
+    net.load_state_dict(critic.net.state_dict())
+    cropped = CompactCritic(net)
+    a2, b2 = _frames(3, size=128, views=2, seed=13), _frames(3, size=128, views=2, seed=14)
+    assert np.array_equal(cropped.compare(task, a2, b2), critic.compare(task, a2[:, :, :128], b2[:, :, :128]))

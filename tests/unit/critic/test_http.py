@@ -345,3 +345,15 @@ def test_body_over_limit_despite_an_undercounting_content_length():
     asyncio.run(BodyLimitMiddleware(app, max_bytes=2048)(scope, receive, send))
     assert [m["status"] for m in sent if m["type"] == "http.response.start"] == [413]
     assert seen == [2000]  # the app stopped at the byte that crossed the limit; its 200 was replaced
+
+
+def test_frames_with_the_wrong_number_of_camera_views_are_a_client_error():
+    from services.critic.compact import CompactCritic
+
+    critic = CompactCritic.create(["t"], resolution=16, widths=(8,), strides=(4,), head_width=8, task_dim=4,
+                                  camera="corner+gripperPOV", frame_views=2)
+    with client_for(critic) as c:
+        r = c.post("/v1/critic/compare", json={"task": "t", "a": png(frame(1)), "b": png(frame(2))})
+        assert locs(r) == [["body", "a"]] and "2 camera view(s) side by side" in r.text
+        r = c.post("/v1/critic/compare", json={"task": "t", "a": png(frame(1, w=24)), "b": png(frame(2, w=24))})
+        assert r.status_code == 200, r.text

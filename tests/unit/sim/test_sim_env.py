@@ -111,3 +111,47 @@ def test_render_from_another_thread_raises(push_env):
     t.start()
     t.join()
     assert errors and "thread" in str(errors[0])
+
+
+def test_composite_camera_tiles_are_the_single_camera_frames():
+    cams = ("corner", "gripperPOV", "behindGripper")
+    rng = np.random.default_rng(1)
+    actions = rng.uniform(-1, 1, (5, 4))
+    with SimEnv("push-v3", 7, camera="+".join(cams), size=32) as env:
+        assert env.cameras == cams and env.frame_shape == (32, 96, 3)
+        env.reset()
+        for a in actions:
+            env.step(a)
+        frame = env.render()
+        assert frame.shape == (32, 96, 3) and frame.dtype == np.uint8 and frame.flags.c_contiguous
+        assert np.array_equal(env.render(), frame)  # switching cameras leaves no state behind
+    tiles = [frame[:, 32 * i : 32 * (i + 1)] for i in range(3)]
+    for cam, tile in zip(cams, tiles, strict=True):
+        with SimEnv("push-v3", 7, camera=cam, size=32) as single:
+            single.reset()
+            for a in actions:
+                single.step(a)
+            assert np.array_equal(single.render(), tile), cam  # flipped (or not) by its own camera's rule
+        assert tile.std() > 0, cam
+    assert not np.array_equal(tiles[0], tiles[1]) and not np.array_equal(tiles[1], tiles[2])
+
+
+@pytest.mark.parametrize("spec", ["corner+nope", "nope", "corner+", "+corner"])
+def test_bad_camera_names_are_refused(spec):
+    with pytest.raises(ValueError, match="nope|empty camera name") as err:
+        SimEnv("push-v3", 7, camera=spec, size=32)
+    if "nope" in spec:
+        assert "'nope'" in str(err.value) and "gripperPOV" in str(err.value)  # lists the valid cameras
+
+
+def test_envs_sharing_a_thread_render_their_own_scene():
+    # Each env has its own GL context; another env rendering (or closing) in this thread must not leave
+    # this one drawing with the wrong context (another model's meshes) or with none (black frames).
+    with SimEnv("push-v3", 7, camera="corner+topview", size=32) as a:
+        a.reset()
+        first = a.render()
+        with SimEnv("drawer-open-v3", 3, size=32) as b:
+            b.reset()
+            b.render()
+            assert np.array_equal(a.render(), first)
+        assert np.array_equal(a.render(), first)

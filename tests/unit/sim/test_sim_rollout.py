@@ -58,3 +58,16 @@ def test_stops_after_first_success():
     assert ep.success
     assert ep.length == ep.first_success_step + 3
     assert ep.successes[ep.first_success_step - 1]
+
+
+def test_composite_camera_episode_records_its_camera():
+    seen = []
+
+    def choose(obs):
+        seen.append(obs)
+        return np.zeros((16, 4))
+
+    with SimEnv("drawer-open-v3", 100, camera="corner+gripperPOV", size=32) as env:
+        ep = run_episode(env, choose, max_steps=10, seed=0)
+    assert ep.frames.shape == (3, 32, 64, 3) and ep.meta["camera"] == "corner+gripperPOV"
+    assert np.array_equal(seen[0].images["corner+gripperPOV"], ep.frames[0])

@@ -207,3 +207,11 @@ def test_episode_source_caches_and_sees_new_episodes(tmp_path):
     rec.close()
     rows = src.rows()
     assert len(rows) == 3 and rows[2].outcome == "unknown" and rows[2].steps == 1
+
+
+def test_composite_frames_are_shown_as_square_tiles_side_by_side():
+    from services.viewer.images import img_tag
+
+    tag = img_tag(np.zeros((32, 64, 3), np.uint8), "two views", size=160)
+    assert 'width="320" height="160"' in tag
+    assert 'width="160" height="160"' in img_tag(np.zeros((32, 32, 3), np.uint8), "one view", size=160)

@@ -162,3 +162,17 @@ def test_env_cache_repins_envs_of_the_same_task():
             assert np.array_equal(c.reset(), fresh.reset())
     finally:
         cache.close()
+
+
+def test_composite_camera_frames(branch):
+    obs, cands = branch
+    with SimWorldModel(camera="corner+gripperPOV", size=SIZE, workers=0) as wm:
+        frames = wm.predict(obs, cands[:2])
+    assert frames.shape == (2, SIZE, 2 * SIZE, 3) and frames.dtype == np.uint8
+    with SimEnv(TASK, IC, camera="corner+gripperPOV", size=SIZE) as env:
+        env.restore(obs.extras["sim_state"])
+        for a in cands[1]:
+            env.step(a)
+        assert np.array_equal(frames[1], env.render())
+    with pytest.raises(ValueError, match="empty camera name"):
+        SimWorldModel(camera="corner++gripperPOV", size=SIZE, workers=0)
