@@ -77,20 +77,23 @@ def _pcts(x: list[float]) -> dict[str, float]:
 STAGES = ("policy", "world_model", "critic")
 
 
-def measure(stack: Any, obs: Any, steps: int, warmup: int, model_ms: Any) -> dict[str, Any]:
+def measure(stack: Any, obs: Any, steps: int, warmup: int, model_ms: Any,
+            lt: LoopThread | None = None) -> dict[str, Any]:
     """Steps through the orchestrator; ``model_ms(chunk)`` says how much of each stage was model compute
     (``{stage: ms}``). Per stage, what the steering core waited minus that compute is the stage's share of
     the overhead (handle routing, transfers, queueing); ``outside_stages`` is the rest (decode, FPS,
     tournament, sessions, gRPC)."""
     from services.orchestrator.client import RobotClient
 
-    lt = LoopThread()
+    own_loop = lt is None
+    lt = lt or LoopThread()
     try:
         lt.run(stack.start())
         client = RobotClient(f"127.0.0.1:{stack.grpc_port}")
         client.open_session(task=TASK)
         wall, inside, server = [], [], []
         per_stage: dict[str, list[float]] = {name: [] for name in (*STAGES, "outside_stages")}
+        split: dict[str, dict[str, list[float]]] = {name: {"transport": [], "in_replica": []} for name in STAGES}
         for i in range(warmup + steps):
             t0 = time.perf_counter()
             chunk = client.step(obs, timeout=60.0)
@@ -98,6 +101,7 @@ def measure(stack: Any, obs: Any, steps: int, warmup: int, model_ms: Any) -> dic
             if chunk.fallback:
                 raise RuntimeError(f"step fell back ({chunk.fallback_reason}): {chunk.fallback_detail}")
             stage_ms = model_ms(chunk)
+            request_ms = stage_ms.pop("request", None)
             m = sum(stage_ms.values())
             if i >= warmup:
                 t = chunk.timings_ms
@@ -106,17 +110,26 @@ def measure(stack: Any, obs: Any, steps: int, warmup: int, model_ms: Any) -> dic
                 server.append(t["total"])
                 for name in STAGES:
                     per_stage[name].append(t[name] - stage_ms[name])
+                    if request_ms is not None:
+                        split[name]["transport"].append(t[name] - request_ms[name])
+                        split[name]["in_replica"].append(request_ms[name] - stage_ms[name])
                 per_stage["outside_stages"].append(w - sum(t[name] for name in STAGES))
             print(f"  step {i:3d}: {w:7.1f} ms at the robot, {m:7.1f} ms in the models", file=sys.stderr)
         client.end_session("unknown")
         client.close()
     finally:
         lt.run(stack.stop(2.0))
-        lt.close()
+        if own_loop:
+            lt.close()
     over = [w - m for w, m in zip(wall, inside, strict=True)]
-    return {"overhead_ms": _pcts(over), "step_ms": _pcts(wall), "model_ms": _pcts(inside),
-            "server_total_ms": _pcts(server), "overhead_by_stage_ms": {k: _pcts(v) for k, v in per_stage.items()},
-            "steps": steps}
+    out = {"overhead_ms": _pcts(over), "step_ms": _pcts(wall), "model_ms": _pcts(inside),
+           "server_total_ms": _pcts(server), "overhead_by_stage_ms": {k: _pcts(v) for k, v in per_stage.items()},
+           "steps": steps}
+    if split["policy"]["transport"]:
+        # transport: the steering core's wait minus the replica's entry-to-return (routing, serialisation,
+        # object-store traffic); in_replica: that minus the backend's compute (checks, batching, copies).
+        out["stage_split_ms"] = {k: {part: _pcts(v) for part, v in d.items()} for k, d in split.items()}
+    return out
 
 
 def in_process(settings: Any, obs: Any, steps: int, warmup: int) -> dict[str, Any]:
@@ -136,7 +149,10 @@ def _replica_compute(handles: Any, lt: LoopThread) -> Any:
             p, w, c = await asyncio.gather(policy.handle.stats.remote(), wm.handle.stats.remote(),
                                            critic.handle.stats.remote())
             return {"policy": p["recent_sample_ms"][-1], "world_model": w["recent_predict_ms"][-1],
-                    "critic": c["recent_compare_ms"][-1]}
+                    "critic": c["recent_compare_ms"][-1],
+                    # entry-to-return inside each replica, to split a stage's overhead in two
+                    "request": {"policy": p["recent_request_ms"][-1], "world_model": w["recent_request_ms"][-1],
+                                "critic": c["recent_request_ms"][-1]}}
 
         return lt.run(last())
 
@@ -144,6 +160,9 @@ def _replica_compute(handles: Any, lt: LoopThread) -> Any:
 
 
 def through_serve(settings: Any, obs: Any, steps: int, warmup: int) -> dict[str, Any]:
+    from services.common.serve_env import apply_serve_env
+
+    env = apply_serve_env(settings)  # settings.orchestrator.serve_fast_path; must precede the ray imports
     import ray
     from ray import serve
 
@@ -155,8 +174,11 @@ def through_serve(settings: Any, obs: Any, steps: int, warmup: int) -> dict[str,
         steerer = ray_steerer(settings)
         lt = LoopThread()
         try:
-            return measure(Stack(settings, "ray", steerer=steerer, rest=False), obs, steps, warmup,
-                           _replica_compute(app_handles(), lt))
+            # One loop for the stack and the stats calls: a handle's router lives on the loop that first
+            # used it (RAY_SERVE_RUN_ROUTER_IN_SEPARATE_LOOP=0).
+            out = measure(Stack(settings, "ray", steerer=steerer, rest=False), obs, steps, warmup,
+                          _replica_compute(app_handles(), lt), lt)
+            return {**out, "serve_env": env}
         finally:
             lt.close()
     finally:
@@ -169,6 +191,7 @@ def main() -> int:
     ap.add_argument("--steps", type=int, default=30)
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--no-serve", action="store_true")
+    ap.add_argument("--no-in-process", action="store_true")
     ap.add_argument("--out", default=str(REPO / "bench/results/overhead.json"))
     args = ap.parse_args()
     from services.common.net import free_port
@@ -179,8 +202,9 @@ def main() -> int:
     st = settings.steering
     result: dict[str, Any] = {"num_samples": st.num_samples, "num_candidates": st.num_candidates,
                               "task": TASK, "ic": IC, "targets_ms": {"in_process_p50": 10, "serve_p50": 30}}
-    print("in process:", file=sys.stderr)
-    result["in_process"] = in_process(settings, obs, args.steps, args.warmup)
+    if not args.no_in_process:
+        print("in process:", file=sys.stderr)
+        result["in_process"] = in_process(settings, obs, args.steps, args.warmup)
     if not args.no_serve:
         print("through Serve:", file=sys.stderr)
         result["serve"] = through_serve(settings, obs, args.steps, args.warmup)

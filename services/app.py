@@ -22,6 +22,7 @@ from ray import serve
 from ray.serve import Application
 from ray.serve.handle import DeploymentHandle
 
+from services.common.serve_env import serve_env
 from services.common.settings import Settings, load_settings, parse_overrides
 from services.critic import deployment as critic_dep
 from services.critic import factory as critic_factory
@@ -68,19 +69,32 @@ def _policy_loader(name: str) -> Any:
     return policy_factory.get_backend(name)
 
 
+def with_env(options: Mapping[str, Any], env: Mapping[str, str]) -> dict[str, Any]:
+    """Deployment options whose replicas also get ``env`` (on top of their own ``runtime_env`` env_vars)."""
+    out = dict(options)
+    actor = dict(out.get("ray_actor_options") or {})
+    runtime_env = dict(actor.get("runtime_env") or {})
+    runtime_env["env_vars"] = {**env, **(runtime_env.get("env_vars") or {})}
+    actor["runtime_env"] = runtime_env
+    out["ray_actor_options"] = actor
+    return out
+
+
 def build_app(settings: Settings) -> Application:
-    """The application graph: ``Ingress(policy, worldmodel, critic, settings)``."""
+    """The application graph: ``Ingress(policy, worldmodel, critic, settings)``. Every replica gets the
+    Serve fast-path environment when it is on (services/common/serve_env.py)."""
     p, w, c = settings.policy, settings.worldmodel, settings.critic
-    policy = policy_dep.PolicyDeployment.options(**policy_dep.deployment_options(p)).bind(
+    env = serve_env(settings)
+    policy = policy_dep.PolicyDeployment.options(**with_env(policy_dep.deployment_options(p), env)).bind(
         p, _policy_loader(p.backend)
     )
-    worldmodel = wm_dep.WorldModelDeployment.options(**wm_dep.deployment_options(w)).bind(
+    worldmodel = wm_dep.WorldModelDeployment.options(**with_env(wm_dep.deployment_options(w), env)).bind(
         w, wm_factory.get_backend(w.backend)
     )
-    critic = critic_dep.CriticDeployment.options(**critic_dep.deployment_options(c)).bind(
+    critic = critic_dep.CriticDeployment.options(**with_env(critic_dep.deployment_options(c), env)).bind(
         c, critic_factory.get_backend(c.backend)
     )
-    return Ingress.options(**INGRESS_OPTIONS).bind(policy, worldmodel, critic, settings)
+    return Ingress.options(**with_env(INGRESS_OPTIONS, env)).bind(policy, worldmodel, critic, settings)
 
 
 def _merge(base: dict[str, Any], top: Mapping[str, Any]) -> dict[str, Any]:

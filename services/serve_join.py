@@ -57,6 +57,9 @@ def wait_for_app(app_name: str, timeout_s: float, poll_s: float = 2.0,
 
 def join_steerer(settings: Any, *, app_name: str | None = None, timeout_s: float = 600.0) -> Any:
     """Connect to the running cluster and return the steering core over the deployed app's handles."""
+    from services.common.serve_env import apply_serve_env
+
+    apply_serve_env(settings)  # the replicas get theirs from the app's runtime_env
     import ray
 
     from services.orchestrator.handles import APP_NAME, app_handles

@@ -46,6 +46,9 @@ def embedded_steerer(settings: Any) -> Steerer:
 def ray_steerer(settings: Any, *, num_cpus: int | None = None) -> Steerer:
     """Start (or join) Ray, deploy the Serve app with its HTTP proxy on ``settings.http``, and return the
     steering core over DeploymentHandles. Call outside a running event loop (``serve.run`` blocks)."""
+    from services.common.serve_env import apply_serve_env
+
+    apply_serve_env(settings)  # before ray.serve is imported, and so also for the cluster ray.init starts
     import ray
 
     from services.app import serve_app

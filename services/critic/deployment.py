@@ -29,7 +29,7 @@ from ray import serve
 from ray.serve import metrics
 
 from services.common.codec import CodecError, check_task
-from services.common.replicas import replica_options, torch_device
+from services.common.replicas import replica_options, timed_request, torch_device
 from services.common.settings import CriticSettings
 from services.critic.factory import make_critic, register_backend
 
@@ -90,6 +90,7 @@ class CriticDeployment:
         self._batch_sizes: Counter[int] = Counter()
         self._recent_batches: deque[int] = deque(maxlen=256)
         self._recent_ms: deque[float] = deque(maxlen=256)  # backend compute per group, inside this replica
+        self._recent_request_ms: deque[float] = deque(maxlen=256)
         self._recent_requests: deque[dict[str, int]] = deque(maxlen=256)
         self._requests = self._pairs = self._encodings = 0
         self._m_batch = metrics.Histogram(
@@ -104,6 +105,7 @@ class CriticDeployment:
         )
 
     # ---- the two verbs --------------------------------------------------------------------------
+    @timed_request
     async def compare_set(self, task: str, frames: np.ndarray, a_idx: np.ndarray, b_idx: np.ndarray) -> np.ndarray:
         """``[P]`` float64: P(frames[b_idx[p]] shows more progress than frames[a_idx[p]])."""
         task = self._check_task(task)
@@ -111,6 +113,7 @@ class CriticDeployment:
         a, b = _check_indices(a_idx, b_idx, len(f))
         return self._unwrap(await self._batch(task, f, a, b))
 
+    @timed_request
     async def compare(self, task: str, frames_a: np.ndarray, frames_b: np.ndarray) -> np.ndarray:
         """``Critic.compare``: ``[B]`` float64, P(frames_b[i] better than frames_a[i])."""
         task = self._check_task(task)
@@ -236,6 +239,7 @@ class CriticDeployment:
             "vision_encodings": self._encodings,
             "recent_requests": list(self._recent_requests),
             "recent_compare_ms": list(self._recent_ms),
+            "recent_request_ms": list(self._recent_request_ms),
             "indexed": self._indexed,
         }
 

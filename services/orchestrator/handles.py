@@ -92,12 +92,23 @@ def _top_level(frames: Any) -> Any:
 class CriticHandle:
     def __init__(self, handle: DeploymentHandle) -> None:
         self.handle = handle
+        self._ref_handle: DeploymentHandle | None = None
+
+    def _frames_handle(self, frames: Any) -> DeploymentHandle:
+        """Frames by reference go through a by-reference handle: over Serve's gRPC transport
+        (``RAY_SERVE_USE_GRPC_BY_DEFAULT``) a by-value handle resolves a reference argument in this process
+        and sends the pixels on, so they would cross twice (services/common/serve_env.py)."""
+        if not isinstance(frames, FrameSet | DeploymentResponse):
+            return self.handle
+        if self._ref_handle is None:
+            self._ref_handle = self.handle.options(_by_reference=True)
+        return self._ref_handle
 
     async def compare(self, task: str, frames_a: np.ndarray, frames_b: np.ndarray) -> np.ndarray:
         return await _result(self.handle.compare.remote(task, np.asarray(frames_a), np.asarray(frames_b)))
 
     async def compare_set(self, task: str, frames: Any, a_idx: np.ndarray, b_idx: np.ndarray) -> np.ndarray:
-        return await _result(self.handle.compare_set.remote(
+        return await _result(self._frames_handle(frames).compare_set.remote(
             task, _top_level(frames), np.asarray(a_idx, dtype=np.int64), np.asarray(b_idx, dtype=np.int64)
         ))
 

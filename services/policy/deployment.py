@@ -26,7 +26,7 @@ from ray import serve
 from ray.serve import metrics
 
 from services.common.callables import call_model, takes_keyword
-from services.common.replicas import replica_options, torch_device
+from services.common.replicas import replica_options, timed_request, torch_device
 from services.common.settings import PolicySettings
 from services.common.types import Observation
 from services.policy.factory import make_policy, register_backend
@@ -62,6 +62,7 @@ class PolicyDeployment:
         self._batch_sizes: Counter[int] = Counter()
         self._recent: deque[int] = deque(maxlen=256)
         self._recent_ms: deque[float] = deque(maxlen=256)  # backend compute per batch, inside this replica
+        self._recent_request_ms: deque[float] = deque(maxlen=256)
         self._requests = 0
         self._m_batch = metrics.Histogram(
             "robocritic_policy_batch_size", "requests per batched policy call",
@@ -69,6 +70,7 @@ class PolicyDeployment:
         )
         self._m_samples = metrics.Counter("robocritic_policy_samples", "action chunks sampled")
 
+    @timed_request
     async def sample(self, obs: Observation, n: int, seed: int | None = None) -> np.ndarray:
         """``n`` i.i.d. chunks for ``obs``: float32 ``[n, H, D]``; ``seed`` makes them reproducible (for
         backends whose sampling takes seeds), whatever else shares the batch."""
@@ -143,6 +145,7 @@ class PolicyDeployment:
             "recent_batch_sizes": list(self._recent),
             "max_batch_size_seen": max(self._batch_sizes, default=0),
             "recent_sample_ms": list(self._recent_ms),
+            "recent_request_ms": list(self._recent_request_ms),
         }
 
     def __del__(self) -> None:

@@ -34,7 +34,7 @@ from ray.serve import metrics
 
 from services.common.callables import call_model, takes_keyword
 from services.common.deadlines import WouldMissDeadline
-from services.common.replicas import replica_options
+from services.common.replicas import replica_options, timed_request
 from services.common.settings import WorldModelSettings
 from services.common.types import Observation
 from services.worldmodel.factory import Loader, make_worldmodel, register_backend
@@ -110,11 +110,13 @@ class WorldModelDeployment:
         self._backend_takes_deadline = takes_keyword(getattr(self._model, "predict", None), "deadline_s")
         self._requests = self._inflight = 0
         self._recent_ms: deque[float] = deque(maxlen=256)
+        self._recent_request_ms: deque[float] = deque(maxlen=256)
         self._m_latency = metrics.Histogram(
             "robocritic_worldmodel_predict_ms", "world model predict latency per request (ms)",
             boundaries=[5, 10, 25, 50, 100, 250, 500, 1000, 2500, 5000, 10000, 30000],
         )
 
+    @timed_request
     async def predict(self, obs: Observation, candidates: np.ndarray, deadline_at: float | None = None) -> np.ndarray:
         """Terminal frames ``[K, h, w, 3]`` uint8, one per candidate chunk ``[K, H, D]``. With ``deadline_at``
         (the wall-clock instant, ``time.time()``, after which the caller stops waiting) a request this
@@ -148,14 +150,16 @@ class WorldModelDeployment:
         self._requests += 1
         return _check_frames(frames, len(cands))
 
+    @timed_request
     async def predict_ref(self, obs: Observation, candidates: np.ndarray, deadline_at: float | None = None) -> FrameSet:
         """Like ``predict``, but the frames stay in the object store; the reply is a small FrameSet."""
-        frames = await self.predict(obs, candidates, deadline_at)
+        frames = await self.predict.__wrapped__(self, obs, candidates, deadline_at)
         return FrameSet(ref=ray.put(frames), shape=tuple(int(d) for d in frames.shape), dtype=str(frames.dtype))
 
     def stats(self) -> dict[str, Any]:
         """Requests served and the backend's recent predict latencies (ms, on the model thread)."""
-        return {"requests": self._requests, "recent_predict_ms": list(self._recent_ms)}
+        return {"requests": self._requests, "recent_predict_ms": list(self._recent_ms),
+                "recent_request_ms": list(self._recent_request_ms)}
 
     def __del__(self) -> None:
         thread, model = getattr(self, "_thread", None), getattr(self, "_model", None)
