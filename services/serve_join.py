@@ -62,14 +62,15 @@ def join_steerer(settings: Any, *, app_name: str | None = None, timeout_s: float
     apply_serve_env(settings)  # the replicas get theirs from the app's runtime_env
     import ray
 
-    from services.orchestrator.handles import APP_NAME, app_handles
+    from services.orchestrator.handles import APP_NAME, app_handles, frames_by_reference
     from services.orchestrator.steerer import Steerer, StepOptions
 
     name = app_name or APP_NAME
     if not ray.is_initialized():
         ray.init(address=os.environ.get("RAY_ADDRESS", "auto"), log_to_driver=False)
     wait_for_app(name, timeout_s)
-    return Steerer(*app_handles(name), StepOptions.from_settings(settings.steering))
+    by_ref = frames_by_reference(settings.orchestrator.serve_frames, joined=True)
+    return Steerer(*app_handles(name, frames_by_reference=by_ref), StepOptions.from_settings(settings.steering))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

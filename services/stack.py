@@ -52,12 +52,14 @@ def ray_steerer(settings: Any, *, num_cpus: int | None = None) -> Steerer:
     import ray
 
     from services.app import serve_app
-    from services.orchestrator.handles import app_handles
+    from services.orchestrator.handles import app_handles, frames_by_reference
 
     if not ray.is_initialized():
         ray.init(num_cpus=num_cpus, include_dashboard=False, log_to_driver=False)
     serve_app(settings)
-    return Steerer(*app_handles(), StepOptions.from_settings(settings.steering))
+    by_ref = frames_by_reference(settings.orchestrator.serve_frames, joined=False)
+    log.info("world model frames go to the critic %s", "by reference" if by_ref else "by value")
+    return Steerer(*app_handles(frames_by_reference=by_ref), StepOptions.from_settings(settings.steering))
 
 
 def _rest_server(settings: Any, critic: Any) -> Any:

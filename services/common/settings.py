@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -109,6 +109,11 @@ class OrchestratorSettings(_Section):
     # Ray Serve's handle fast path (gRPC between handles and replicas, no router/user-code thread hops):
     # ~3 ms instead of ~7 ms a handle call here. services/common/serve_env.py says what it sets.
     serve_fast_path: bool = True
+    # How the world model's frames reach the critic deployment: "reference" (object store, world-model node
+    # -> critic node, never through this process), "value" (through this process over Serve's gRPC channel:
+    # ~5 ms faster a step here, but the pixels cross twice), "auto" (value on a one-node cluster started by
+    # `robocritic serve --mode ray`, where nothing crosses a network; reference when joining a cluster).
+    serve_frames: Literal["auto", "reference", "value"] = "auto"
 
 
 class HttpSettings(_Section):

@@ -79,6 +79,19 @@ class WorldModelHandle:
         return frames
 
 
+def frames_by_reference(setting: str, *, joined: bool) -> bool:
+    """``orchestrator.serve_frames`` -> whether the world model's frames go by reference. ``auto``: by value
+    only on a one-node cluster this process runs in ``ray`` mode (``joined`` False), where no frame crosses a
+    network either way; a joined cluster (KubeRay, compose) may span nodes, or gain them."""
+    if setting == "auto":
+        if joined:
+            return True
+        import ray
+
+        return sum(1 for n in ray.nodes() if n.get("Alive")) != 1
+    return setting == "reference"
+
+
 def _top_level(frames: Any) -> Any:
     """What to pass as the critic call's ``frames`` argument: an object-store reference (resolved by Ray
     in the critic replica) or a pending DeploymentResponse (ditto), else the array itself."""
@@ -116,10 +129,11 @@ class CriticHandle:
         return await _result(self.handle.stats.remote())
 
 
-def app_handles(app_name: str = APP_NAME) -> tuple[PolicyHandle, WorldModelHandle, CriticHandle]:
+def app_handles(app_name: str = APP_NAME, *, frames_by_reference: bool = True
+                ) -> tuple[PolicyHandle, WorldModelHandle, CriticHandle]:
     """Adapters over the deployments of a running app built by ``services.app.build_app``."""
     return (
         PolicyHandle(serve.get_deployment_handle(POLICY, app_name)),
-        WorldModelHandle(serve.get_deployment_handle(WORLDMODEL, app_name)),
+        WorldModelHandle(serve.get_deployment_handle(WORLDMODEL, app_name), by_reference=frames_by_reference),
         CriticHandle(serve.get_deployment_handle(CRITIC, app_name)),
     )

@@ -223,6 +223,19 @@ def test_steer_step_through_handles(app):
     steerer.close()
 
 
+def test_frames_by_value_choose_as_by_reference(app):
+    opts = StepOptions.from_settings(app.settings.steering).with_(deadline_s=30.0)
+    by_ref = Steerer(*app_handles(), opts)
+    by_value = Steerer(*app_handles(frames_by_reference=False), opts)
+    a, b = _run(by_ref.step(app.obs)), _run(by_value.step(app.obs))
+    assert not a.fallback and not b.fallback, (b.fallback_reason, b.fallback_detail)
+    assert isinstance(a.frames, FrameSet) and isinstance(b.frames, np.ndarray)
+    assert b.frames.shape == a.frames.shape and np.array_equal(b.frames, _run(a.frames.resolve()))
+    assert b.chosen_index == a.chosen_index and np.array_equal(b.result.votes, a.result.votes)
+    by_ref.close()
+    by_value.close()
+
+
 def test_late_or_failing_models_fall_back_by_stage(app):
     steerer = Steerer(*app_handles(), StepOptions.from_settings(app.settings.steering))
     late = _run(steerer.step(app.obs, steerer.options.with_(deadline_s=0.12, deadline_margin_s=0.0, shed=False)))

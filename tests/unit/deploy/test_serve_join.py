@@ -59,3 +59,4 @@ def test_join_steerer_uses_the_running_app_without_deploying(monkeypatch):
     assert isinstance(steerer.critic, CriticHandle)
     assert sorted(asked) == [("critic", "robocritic"), ("policy", "robocritic"), ("worldmodel", "robocritic")]
     assert (steerer.options.num_samples, steerer.options.num_candidates) == (20, 4)
+    assert steerer.worldmodel.by_reference  # a joined cluster may span nodes: frames cross once
