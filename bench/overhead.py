@@ -174,8 +174,8 @@ def through_serve(settings: Any, obs: Any, steps: int, warmup: int) -> dict[str,
         steerer = ray_steerer(settings)
         lt = LoopThread()
         try:
-            # One loop for the stack and the stats calls: a handle's router lives on the loop that first
-            # used it (RAY_SERVE_RUN_ROUTER_IN_SEPARATE_LOOP=0).
+            # One loop for the stack and the stats calls (Serve caches one handle per deployment per
+            # process, so both use the same handles; the figures in overhead.json were measured this way).
             out = measure(Stack(settings, "ray", steerer=steerer, rest=False), obs, steps, warmup,
                           _replica_compute(app_handles(), lt), lt)
             return {**out, "serve_env": env}

@@ -1,7 +1,8 @@
 """Ray Serve's handle fast path, as the environment variables Serve reads when it is imported.
 
-Measured here (2 vCPU, ray 2.61, ``bench/overhead.py``): a trivial handle call takes ~7 ms by default
-and ~3 ms with these set; a steering step makes three sequential calls. What each does:
+Measured here (2 vCPU, ray 2.61, a throw-away micro-benchmark): a trivial handle call takes ~7 ms p50 by
+default and ~3.5-4 ms over gRPC; a steering step makes three sequential calls (``bench/overhead.py``:
+47.6 -> 39.1 ms of overhead a step, docs/serving.md). What each does:
 
 * ``RAY_SERVE_USE_GRPC_BY_DEFAULT=1``: a handle talks to its replicas over gRPC instead of as a Ray actor
   task (by value; a handle that must pass object references asks for ``_by_reference=True`` itself, as

@@ -106,8 +106,8 @@ class OrchestratorSettings(_Section):
     rpc_margin_s: float = Field(0.05, ge=0)
     drain_grace_s: float = Field(10.0, ge=0)
     metrics_port: int = Field(0, ge=0, le=65535)  # Prometheus /metrics of the orchestrator process; 0 = off
-    # Ray Serve's handle fast path (gRPC between handles and replicas, no router/user-code thread hops):
-    # ~3 ms instead of ~7 ms a handle call here. services/common/serve_env.py says what it sets.
+    # Ray Serve's handle fast path (gRPC between handles and replicas, replica code on its own loop):
+    # ~3.5-4 ms instead of ~7 ms a handle call here. services/common/serve_env.py says what it sets.
     serve_fast_path: bool = True
     # How the world model's frames reach the critic deployment: "reference" (object store, world-model node
     # -> critic node, never through this process), "value" (through this process over Serve's gRPC channel:

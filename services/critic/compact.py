@@ -296,6 +296,10 @@ class CompactCritic:
     def inputs(self, frames: np.ndarray) -> torch.Tensor:
         """uint8 frames -> the net's input: checked views, the checkpoint's tiles, normalised."""
         self.check_views(frames)
+        return self._tiles(frames)
+
+    def _tiles(self, frames: np.ndarray) -> torch.Tensor:
+        """``inputs`` for frames whose views the caller has checked already (once per call, not per batch)."""
         return to_input(frames, self.config.resolution, self.config.views)
 
     @torch.no_grad()
@@ -324,7 +328,7 @@ class CompactCritic:
             for s in range(0, n, self.config.eval_batch):
                 a, b = lo[s : s + self.config.eval_batch], hi[s : s + self.config.eval_batch]
                 ids = torch.full((a.shape[0],), self.task_id(task), dtype=torch.long)
-                logit = self.net(self.inputs(a), self.inputs(b), ids)
+                logit = self.net(self._tiles(a), self._tiles(b), ids)
                 logits[s : s + a.shape[0]] = logit.double().numpy()
         finally:
             self.net.train(was_training)
@@ -356,7 +360,7 @@ class CompactCritic:
         was_training = self.net.training
         self.net.eval()
         try:
-            x = torch.cat([self.inputs(frames[s : s + self.config.eval_batch])
+            x = torch.cat([self._tiles(frames[s : s + self.config.eval_batch])
                            for s in range(0, k, self.config.eval_batch)])
             parts = [self.net.features(x[s : s + self.config.eval_batch]) for s in range(0, k, self.config.eval_batch)]
             feats, p, q = (torch.cat([t[j] for t in parts]) for j in range(3))

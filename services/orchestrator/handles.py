@@ -21,6 +21,7 @@ import time
 from typing import Any
 
 import numpy as np
+import ray
 from ray import serve
 from ray.exceptions import RayTaskError
 from ray.serve.handle import DeploymentHandle, DeploymentResponse
@@ -86,8 +87,6 @@ def frames_by_reference(setting: str, *, joined: bool) -> bool:
     if setting == "auto":
         if joined:
             return True
-        import ray
-
         return sum(1 for n in ray.nodes() if n.get("Alive")) != 1
     return setting == "reference"
 
