@@ -1,7 +1,7 @@
 """``robocritic loadtest`` end to end (as ``python -m services.loadtest.cli``): its own stack in a child
 process with the latency backends, simulated robots over gRPC on loopback, the JSON report and the PNG;
 overload is refused quickly with RESOURCE_EXHAUSTED or shed at once; the stack can run in Ray Serve; bad
-input exits 2 naming the option. Time scale 0.01-0.02: a 25 s model step sleeps 0.25-0.5 s."""
+input exits 2 naming the option. Time scale 0.01-0.1: a 25 s model step sleeps 0.25-2.5 s."""
 
 from __future__ import annotations
 
@@ -83,13 +83,16 @@ def test_past_capacity_steps_are_shed_at_once_and_goodput_holds(tmp_path):
 
 @pytest.mark.timeout(240)
 def test_the_stack_under_test_can_run_the_models_in_ray_serve(tmp_path):
-    proc, rep = _run(tmp_path, "--stack-mode", "ray", "--preset", "distilled-a100", "--time-scale", "0.02",
+    # time scale 0.1, not 0.02: each step also pays Serve's real hops (70-145 ms on 2-CPU boxes, measured),
+    # which at 0.02 count 50x as model seconds and pushed p50 past the bound on a loaded CI run
+    proc, rep = _run(tmp_path, "--stack-mode", "ray", "--preset", "distilled-a100", "--time-scale", "0.1",
                      "--robots", "2", "--load", "2", "--duration", "100", "--warmup", "20", timeout=220)
     assert rep is not None, proc.stderr
     (p,) = rep["points"]
     assert rep["stack"].startswith("own (ray") and "exit code 0" in rep["stack"], rep["stack"]
     assert p["steps"] > 0 and p["failed"] == 0, p
-    assert 7.3 <= p["p50_s"] < 7.3 + 6.0, p  # a lone step's cost: the latency backends ran in the replicas
+    # a step's model cost (7.3 s) plus the two robots' videos sharing 8 slots: the latency backends ran in the replicas
+    assert 7.3 <= p["p50_s"] < 7.3 + 6.0, p
     assert p["utilisation"] is not None and p["utilisation"] > 0.2, p  # the replica wrote its slot accounting
 
 
