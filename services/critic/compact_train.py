@@ -247,6 +247,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="add the pixel-difference stream to the critic (CompactConfig.pixel_diff)")
     p.add_argument("--success-only", action="store_true",
                    help="the paper's ablation: train on success-success pairs only")
+    p.add_argument("--sf-min-diff", type=float, default=0.0, metavar="D",
+                   help="training S-F pairs start where the two rollouts' frames first differ by D (mean absolute "
+                        "pixel difference, 0-255; default 0: every t, as the paper); evaluation keeps every t")
     p.add_argument("--views", nargs="+", type=int, default=None, metavar="I",
                    help="train on these views of multi-camera frames only, e.g. 0 = the first camera of "
                         "'corner+gripperPOV' (default: all)")
@@ -277,7 +280,7 @@ def run(args: argparse.Namespace, settings: Any = None) -> int:
     torch.set_num_threads(1)
     pcfg = PairConfig(tasks=tuple(args.tasks) if args.tasks else None, seed=args.seed, use_branch=args.branch,
                       ss_sf_ratio=args.ratio if args.ratio > 0 else None,
-                      train_rules=("ss",) if args.success_only else ("ss", "sf"))
+                      train_rules=("ss",) if args.success_only else ("ss", "sf"), sf_train_min_diff=args.sf_min_diff)
     data = build_critic_data(store, pcfg)
     print(format_counts(data.counts))
     print({k: len(v) for k, v in data.sets.items()})

@@ -254,6 +254,7 @@ def run(args: argparse.Namespace, settings: Any = None) -> int:
     import sys
 
     from services.critic.compact import CompactCritic
+    from services.critic.ensemble import load
     from services.critic.named import parse_named
     from services.sim.dataset import EpisodeStore
 
@@ -263,7 +264,7 @@ def run(args: argparse.Namespace, settings: Any = None) -> int:
         print(f"critic eval: {exc}", file=sys.stderr)
         return 2
     store = EpisodeStore(args.episodes)
-    critics = {name: CompactCritic.load(path) for name, path in named.items()}
+    critics = {name: load(path) for name, path in named.items()}
     first_name, first = next(iter(critics.items()))
     data = critic_data(store, first, named[first_name])
     train_eps = sorted(set(data.sets["train"].ep_a.tolist()) | set(data.sets["train"].ep_b.tolist()))

@@ -19,8 +19,9 @@ Loader = Callable[..., Critic]
 _REGISTRY = Registry("critic", {
     # The paper's critic: a (fine-tuned) Qwen2.5-VL checkpoint directory (or a LoRA adapter directory).
     "vlm": "services.critic.vlm.critic:VLMCritic.from_pretrained",
-    # The small CPU critic trained on the policy's own rollouts (safetensors + config.json).
-    "compact": "services.critic.compact:CompactCritic.load",
+    # The small CPU critic trained on the policy's own rollouts (safetensors + config.json), or an
+    # ensemble folder of them (ensemble.json).
+    "compact": "services.critic.ensemble:load",
     # A modelled-cost stand-in for load tests (services/loadtest/latency.py).
     "latency": "services.loadtest.latency:load_critic",
 })

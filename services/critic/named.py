@@ -8,7 +8,8 @@ from pathlib import Path
 
 def parse_named(items: Sequence[str], first: str = "full") -> dict[str, str]:
     """NAME=CKPT pairs in order; a bare CKPT is named ``first`` (first item) or ``criticN``. Raises
-    ValueError naming the argument when a name is empty, repeated, or a checkpoint has no config.json."""
+    ValueError naming the argument when a name is empty, repeated, or a checkpoint has no config.json
+    (ensemble.json for an ensemble)."""
     out: dict[str, str] = {}
     for i, item in enumerate(items):
         name, sep, path = item.partition("=")
@@ -18,6 +19,6 @@ def parse_named(items: Sequence[str], first: str = "full") -> dict[str, str]:
             raise ValueError(f"--critic: expected [NAME=]CKPT with distinct names, got {item!r}")
         out[name] = path
     for name, path in out.items():
-        if not (Path(path) / "config.json").is_file():
+        if not any((Path(path) / f).is_file() for f in ("config.json", "ensemble.json")):
             raise ValueError(f"--critic {name}: no checkpoint at {path}")
     return out

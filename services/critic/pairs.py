@@ -245,6 +245,28 @@ def branch_pairs(candidates: Iterable[BranchCandidate], *, min_progress_gap: flo
     return Pairs.canonical(w[:, 0], w[:, 1], b[:, 0], b[:, 1], BRANCH, NO_INTERVAL)
 
 
+def sf_from_divergence(pairs: Pairs, frames: Any, min_diff: float) -> Pairs:
+    """Drops the S-F pairs taken before their two rollouts visibly part (training only: evaluation keeps
+    the paper's every ``t``). Per (failure, success) episode pair, the divergence frame is the first ``t``
+    whose two frames differ by at least ``min_diff`` (mean absolute difference, 0-255 scale); pairs before
+    it show two near-identical frames whose label the frames cannot carry, and teach a critic noise.
+    ``frames(ep)`` returns an episode's ``[F, h, w, 3]`` uint8 frames. Other kinds pass unchanged."""
+    if min_diff <= 0 or not len(pairs):
+        return pairs
+    sf = np.flatnonzero(pairs.kind == SF)
+    keep = np.ones(len(pairs), bool)
+    lo, hi = np.minimum(pairs.ep_a[sf], pairs.ep_b[sf]), np.maximum(pairs.ep_a[sf], pairs.ep_b[sf])
+    for e1, e2 in sorted(set(zip(lo.tolist(), hi.tolist(), strict=True))):
+        rows = sf[(lo == e1) & (hi == e2)]
+        f1, f2 = frames(e1), frames(e2)
+        n = min(len(f1), len(f2))
+        d = np.abs(f1[:n].astype(np.int16) - f2[:n].astype(np.int16)).mean(axis=(1, 2, 3))
+        apart = np.flatnonzero(d >= min_diff)
+        start = int(apart[0]) if len(apart) else n
+        keep[rows[pairs.fr_a[rows] < start]] = False
+    return pairs.take(np.flatnonzero(keep))
+
+
 # ---------------------------------------------------------------------------------------------- order, balance
 
 def randomize_order(pairs: Pairs, seed: int = 0) -> Pairs:

@@ -34,6 +34,7 @@ from services.critic.pairs import (
     counts_table,
     randomize_order,
     select_episodes,
+    sf_from_divergence,
     success_failure_pairs,
     success_success_pairs,
 )
@@ -112,6 +113,9 @@ class PairConfig:
     intervals: tuple[int, ...] = SS_INTERVALS
     sf_pairing: str = "all"
     sf_start: int = 0  # 0 = paper; 1 drops the t = 0 pairs whose frames show the same reset state
+    # Training S-F pairs start where the two rollouts' frames first differ by this much (mean |diff|,
+    # 0-255; 0 = every t, the paper). Evaluation sets always keep every t.
+    sf_train_min_diff: float = 0.0
     ss_sf_ratio: float | None = 1.0  # the paper's balancing; None = off
     balance_eval: bool = True  # balance test/ood/unseen too, so "overall" mixes kinds as training does
     use_branch: bool = False
@@ -188,6 +192,7 @@ def build_critic_data(store: Sequence[Any], cfg: PairConfig | None = None, split
         raw = _rule_pairs(store, eps, cfg, seed=cfg.seed + 101 * k, rules=rules)
         if name == "train":
             counts = counts_table(store, raw, [i for i in eps if i in traj])
+            raw = sf_from_divergence(raw, lambda i: store.read_array(i, "frames"), cfg.sf_train_min_diff)
         if name == "train" or cfg.balance_eval:
             raw = balance(store, raw, cfg.ss_sf_ratio, seed=cfg.seed + 101 * k + 1)
         sets[name] = randomize_order(raw, seed=cfg.seed + 101 * k + 2)

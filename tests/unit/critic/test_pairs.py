@@ -20,6 +20,7 @@ from services.critic.pairs import (
     counts_table,
     format_counts,
     randomize_order,
+    sf_from_divergence,
     success_failure_pairs,
     success_success_pairs,
 )
@@ -125,6 +126,27 @@ def test_counts_table(hand):
     assert "| t | 3 | 3 | 11 | 17 | 0 |" in format_counts(table)
 
 
+def test_sf_pairs_start_where_the_rollouts_part(hand):
+    ss, sf = success_success_pairs(hand, [0, 1, 2]), success_failure_pairs(hand, [0, 1, 2])
+    pairs = randomize_order(Pairs.concat([ss, sf]), seed=4)  # presented order: failure first or second
+    # C (2) and A (0) share frames 0-2, then differ by 3 levels everywhere; C and B (1) part at frame 5
+    # by exactly the threshold (1 level is below it)
+    frames = {i: np.zeros((hand[i].n_frames, 2, 2, 3), np.uint8) for i in (0, 1, 2)}
+    frames[0][3:] = 3
+    frames[1][4] = 1
+    frames[1][5:] = 2
+    out = sf_from_divergence(pairs, frames.__getitem__, 2.0)
+    kept = out.of_kind(SF)
+    by_pair = {}
+    for a, b, t in zip(kept.ep_a.tolist(), kept.ep_b.tolist(), kept.fr_a.tolist(), strict=True):
+        by_pair.setdefault(tuple(sorted((a, b))), []).append(t)
+    assert {k: sorted(v) for k, v in by_pair.items()} == {(0, 2): [3, 4, 5, 6, 7], (1, 2): [5]}
+    assert np.array_equal(out.of_kind(SS).canonical_keys(), pairs.of_kind(SS).canonical_keys())  # S-S untouched
+    assert sf_from_divergence(pairs, frames.__getitem__, 0.0) is pairs  # 0 = the paper's every t
+    never = sf_from_divergence(pairs, lambda i: np.zeros((hand[i].n_frames, 2, 2, 3), np.uint8), 0.5)
+    assert len(never.of_kind(SF)) == 0 and len(never.of_kind(SS)) == len(ss)
+
+
 def test_ic_split_disjoint_ood_outside_train_range(bars):
     split = split_ics(bars, seed=0)
     for task in ("bar-a", "bar-b"):
@@ -160,6 +182,15 @@ def test_success_only_ablation_trains_without_sf_but_tests_on_both(bars):
     assert np.sum(data.sets["val"].kind == SF) == 0
     assert np.sum(data.sets["test"].kind == SF) > 0 and np.sum(data.sets["test"].kind == SS) > 0
     assert PairConfig.from_dict(cfg.to_dict()) == cfg
+
+
+def test_divergence_filter_applies_to_training_pairs_only(bars):
+    plain = build_critic_data(bars, PairConfig(tasks=("bar-a",), seed=1, ss_sf_ratio=None))
+    cut = build_critic_data(bars, PairConfig(tasks=("bar-a",), seed=1, ss_sf_ratio=None, sf_train_min_diff=1e9))
+    assert np.sum(plain.sets["train"].kind == SF) > 0 and np.sum(cut.sets["train"].kind == SF) == 0
+    assert np.sum(cut.sets["train"].kind == SS) == np.sum(plain.sets["train"].kind == SS)
+    for name in ("val", "test", "ood"):  # judged on the paper's every t
+        assert np.array_equal(cut.sets[name].canonical_keys(), plain.sets[name].canonical_keys())
 
 
 def test_pairset_materialises_lazily(bars):
