@@ -2,6 +2,7 @@
 
     python bench/overhead.py                 # in process, then through Ray Serve (K=5, N=100)
     python bench/overhead.py --no-serve      # in process only
+    python bench/overhead.py --image-encoding png   # the robot sends PNG instead of raw RGB
 
 * **in process** (``robocritic serve --mode embedded``): a robot client steps the gRPC orchestrator on
   loopback; the models (trained policy, simulator world model, compact critic) run inside it. Model time
@@ -12,8 +13,12 @@
   ``recent_predict_ms``, ``recent_compare_ms``); handle routing, object-store transfers and queueing in
   Serve count as overhead.
 
-The same observation (push-v3, a held-out initial condition, after 16 steps) is planned every step.
-Writes ``bench/results/overhead.json``.
+The same observation (push-v3, a held-out initial condition, after 16 steps) is planned every step. The
+robot sends its camera frame raw (``--image-encoding raw``, the default here; what the load test's robots
+and a robot on a LAN send): the image codec is the robot's choice, not the orchestrator's work. Its cost
+for this frame is measured beside the steps and written as ``image_codec_ms`` (PNG encode at the robot,
+PNG decode in the orchestrator; about 3-6 ms a step together on this machine, most of what the in-process
+overhead was when the bench's robot sent PNG). Writes ``bench/results/overhead.json``.
 """
 
 from __future__ import annotations
@@ -78,7 +83,7 @@ STAGES = ("policy", "world_model", "critic")
 
 
 def measure(stack: Any, obs: Any, steps: int, warmup: int, model_ms: Any,
-            lt: LoopThread | None = None) -> dict[str, Any]:
+            lt: LoopThread | None = None, image_encoding: str = "raw") -> dict[str, Any]:
     """Steps through the orchestrator; ``model_ms(chunk)`` says how much of each stage was model compute
     (``{stage: ms}``). Per stage, what the steering core waited minus that compute is the stage's share of
     the overhead (handle routing, transfers, queueing); ``outside_stages`` is the rest (decode, FPS,
@@ -89,7 +94,7 @@ def measure(stack: Any, obs: Any, steps: int, warmup: int, model_ms: Any,
     lt = lt or LoopThread()
     try:
         lt.run(stack.start())
-        client = RobotClient(f"127.0.0.1:{stack.grpc_port}")
+        client = RobotClient(f"127.0.0.1:{stack.grpc_port}", image_encoding=image_encoding)
         client.open_session(task=TASK)
         wall, inside, server = [], [], []
         per_stage: dict[str, list[float]] = {name: [] for name in (*STAGES, "outside_stages")}
@@ -132,13 +137,34 @@ def measure(stack: Any, obs: Any, steps: int, warmup: int, model_ms: Any,
     return out
 
 
-def in_process(settings: Any, obs: Any, steps: int, warmup: int) -> dict[str, Any]:
+def image_codec(obs: Any, reps: int = 50) -> dict[str, Any]:
+    """What the observation's frames cost to send as PNG (robot: encode; orchestrator: decode) and raw."""
+    from services.common import codec
+
+    out: dict[str, Any] = {}
+    for enc in ("png", "raw"):
+        msg = codec.observation_to_proto(obs, image_encoding=enc)
+        enc_ms, dec_ms = [], []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            msg = codec.observation_to_proto(obs, image_encoding=enc)
+            t1 = time.perf_counter()
+            codec.observation_from_proto(msg, codec.DEFAULT_LIMITS)
+            enc_ms.append((t1 - t0) * 1e3)
+            dec_ms.append((time.perf_counter() - t1) * 1e3)
+        out[enc] = {"bytes": len(msg.SerializeToString()), "encode_at_robot_ms": _pcts(enc_ms),
+                    "decode_in_orchestrator_ms": _pcts(dec_ms)}
+    return out
+
+
+def in_process(settings: Any, obs: Any, steps: int, warmup: int, image_encoding: str = "raw") -> dict[str, Any]:
     from services.stack import Stack
 
     def model_ms(chunk: Any) -> dict[str, float]:
         return {name: chunk.timings_ms[name] for name in STAGES}
 
-    return measure(Stack(settings, "embedded", rest=False), obs, steps, warmup, model_ms)
+    return measure(Stack(settings, "embedded", rest=False), obs, steps, warmup, model_ms,
+                   image_encoding=image_encoding)
 
 
 def _replica_compute(handles: Any, lt: LoopThread) -> Any:
@@ -159,7 +185,7 @@ def _replica_compute(handles: Any, lt: LoopThread) -> Any:
     return model_ms
 
 
-def through_serve(settings: Any, obs: Any, steps: int, warmup: int) -> dict[str, Any]:
+def through_serve(settings: Any, obs: Any, steps: int, warmup: int, image_encoding: str = "raw") -> dict[str, Any]:
     from services.common.serve_env import apply_serve_env
 
     env = apply_serve_env(settings)  # settings.orchestrator.serve_fast_path; must precede the ray imports
@@ -177,7 +203,7 @@ def through_serve(settings: Any, obs: Any, steps: int, warmup: int) -> dict[str,
             # One loop for the stack and the stats calls (Serve caches one handle per deployment per
             # process, so both use the same handles; the figures in overhead.json were measured this way).
             out = measure(Stack(settings, "ray", steerer=steerer, rest=False), obs, steps, warmup,
-                          _replica_compute(app_handles(), lt), lt)
+                          _replica_compute(app_handles(), lt), lt, image_encoding=image_encoding)
             return {**out, "serve_env": env}
         finally:
             lt.close()
@@ -192,6 +218,8 @@ def main() -> int:
     ap.add_argument("--warmup", type=int, default=3)
     ap.add_argument("--no-serve", action="store_true")
     ap.add_argument("--no-in-process", action="store_true")
+    ap.add_argument("--image-encoding", choices=("raw", "png", "jpeg"), default="raw",
+                    help="how the robot sends its camera frame (default raw; image_codec_ms itemises PNG's cost)")
     ap.add_argument("--out", default=str(REPO / "bench/results/overhead.json"))
     args = ap.parse_args()
     from services.common.net import free_port
@@ -201,13 +229,14 @@ def main() -> int:
     obs = observation()
     st = settings.steering
     result: dict[str, Any] = {"num_samples": st.num_samples, "num_candidates": st.num_candidates,
-                              "task": TASK, "ic": IC, "targets_ms": {"in_process_p50": 10, "serve_p50": 30}}
+                              "task": TASK, "ic": IC, "targets_ms": {"in_process_p50": 10, "serve_p50": 30},
+                              "image_encoding": args.image_encoding, "image_codec_ms": image_codec(obs)}
     if not args.no_in_process:
         print("in process:", file=sys.stderr)
-        result["in_process"] = in_process(settings, obs, args.steps, args.warmup)
+        result["in_process"] = in_process(settings, obs, args.steps, args.warmup, args.image_encoding)
     if not args.no_serve:
         print("through Serve:", file=sys.stderr)
-        result["serve"] = through_serve(settings, obs, args.steps, args.warmup)
+        result["serve"] = through_serve(settings, obs, args.steps, args.warmup, args.image_encoding)
     result["command"] = "python " + " ".join(shlex.quote(a) for a in ["bench/overhead.py", *sys.argv[1:]])
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(result, indent=1) + "\n")

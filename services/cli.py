@@ -21,6 +21,7 @@ COMMANDS: list[tuple[tuple[str, ...], str, str]] = [
     (("critic", "pairs"), "services.critic.cli_pairs", "the paper's pair sets from labelled rollouts: counts table"),
     (("critic", "train"), "services.critic.compact_train", "train the compact CPU critic on rollout pairs"),
     (("critic", "eval"), "services.critic.evaluate", "offline critic accuracy: S-S, S-F, fine/coarse, OOD, unseen"),
+    (("critic", "ensemble"), "services.critic.cli_ensemble", "one critic folder from trained compact critics (mean logit)"),
     (("worldmodel", "train"), "services.worldmodel.hunyuan.train_cli",
      "fine-tune the action-conditioned HunyuanVideo-1.5 world model"),
     (("eval", "steering"), "services.sim.steering_eval", "in-loop success: base, oracle and critics on held-out ICs"),
