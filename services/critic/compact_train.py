@@ -240,7 +240,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-steps", type=int, default=3000)
     p.add_argument("--ratio", type=float, default=1.0, help="#S-S : #S-F after balancing (<=0: off)")
     p.add_argument("--branch", action="store_true", help="also use branch pairs (episodes of kind 'branch')")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seeds the IC split and the pairs (and, by default, training)")
+    p.add_argument("--init-seed", type=int, default=None,
+                   help="seeds the weights, batch order and augmentation only (default: --seed): members of an "
+                        "ensemble differ here and share the split")
     p.add_argument("--patience", type=int, default=TrainConfig.patience,
                    help="evaluations (every 100 steps) without a gain before early stopping")
     p.add_argument("--pixel-diff", action="store_true",
@@ -287,7 +290,8 @@ def run(args: argparse.Namespace, settings: Any = None) -> int:
     cache = FrameCache(store)
     train = PairSet(store, data.sets["train"], cache=cache)
     val = PairSet(store, data.sets["val"], cache=cache)
-    tcfg = TrainConfig(max_minutes=args.max_minutes, max_steps=args.max_steps, seed=args.seed, patience=args.patience)
+    seed = args.seed if args.init_seed is None else args.init_seed
+    tcfg = TrainConfig(max_minutes=args.max_minutes, max_steps=args.max_steps, seed=seed, patience=args.patience)
     camera, n_views = store_camera(store)
     mcfg = CompactConfig(tasks=data.train_tasks, resolution=args.resolution, pixel_diff=args.pixel_diff,
                          camera=camera, frame_views=n_views, views=tuple(args.views or ()))

@@ -4,6 +4,7 @@
 sets of a :class:`~services.critic.splits.CriticData` and returns::
 
     {"overall", "ss", "sf", "fine", "coarse", "ood", "unseen_tasks",   # accuracy or None (no pairs)
+     "branch",                                                         # branch pairs of the test ICs
      "per_task": {task: {"overall", "ss", "sf", "fine", "coarse", "ood", "unseen"}},
      "per_interval": {"<l frames>": acc}, "sf_by_time": {"0-25%": acc, ...},
      "ood_detail": {...}, "unseen_detail": {...}, "n": {...}}
@@ -12,6 +13,11 @@ overall/ss/sf = ID held-out ICs (the "test" split; balanced like training when `
 S-S at {4, 8, 12, 16} frames (0.25-1 s at 16 Hz), coarse = S-S at least half an episode apart, ood =
 held-out ICs whose object placement lies beyond every training IC's, unseen_tasks = tasks never trained
 on. A tie (p == 0.5 exactly) counts half: the critic preferred neither frame.
+
+overall, ood and unseen_tasks are over the paper's pairs (S-S and S-F) only, whatever the critic trained
+on: a critic trained with branch pairs has them in its held-out sets too, and mixing them into "overall"
+would make it a different measure from the paper's (and from a critic trained without them). Their
+accuracy is its own key, ``branch``.
 
 CLI: ``python -m services.critic.evaluate --episodes DIR --critic CKPT --out DIR`` (adds the baseline rows).
 """
@@ -29,11 +35,11 @@ from typing import Any
 
 import numpy as np
 
-from services.critic.pairs import SF, SS, Pairs
+from services.critic.pairs import BRANCH, SF, SS, Pairs
 from services.critic.pairset import FrameCache, PairSet
 from services.critic.splits import CriticData
 
-KEYS = ("overall", "ss", "sf", "fine", "coarse", "ood", "unseen_tasks")
+KEYS = ("overall", "ss", "sf", "fine", "coarse", "ood", "unseen_tasks", "branch")
 
 
 def accuracy(probs: np.ndarray, labels: np.ndarray) -> float | None:
@@ -83,11 +89,18 @@ def _scores(store: Any, sets: Mapping[str, Pairs], critic: Any, batch_size: int,
     return out
 
 
+def _paper(p: np.ndarray, pairs: Pairs) -> float | None:
+    """Accuracy over the paper's pairs (S-S and S-F), leaving branch pairs out."""
+    m = pairs.kind != BRANCH
+    return accuracy(p[m], pairs.label[m])
+
+
 def _breakdown(p: np.ndarray, pairs: Pairs, tasks: np.ndarray, task: str | None = None) -> dict[str, float | None]:
     m = np.ones(len(pairs), bool) if task is None else tasks == task
-    return {"overall": accuracy(p[m], pairs.label[m]),
+    return {"overall": accuracy(p[m & (pairs.kind != BRANCH)], pairs.label[m & (pairs.kind != BRANCH)]),
             "ss": accuracy(p[m & (pairs.kind == SS)], pairs.label[m & (pairs.kind == SS)]),
-            "sf": accuracy(p[m & (pairs.kind == SF)], pairs.label[m & (pairs.kind == SF)])}
+            "sf": accuracy(p[m & (pairs.kind == SF)], pairs.label[m & (pairs.kind == SF)]),
+            "branch": accuracy(p[m & (pairs.kind == BRANCH)], pairs.label[m & (pairs.kind == BRANCH)])}
 
 
 def evaluate(critic: Any, store: Any, data: CriticData, *, batch_size: int = 64,
@@ -108,12 +121,13 @@ def evaluate(critic: Any, store: Any, data: CriticData, *, batch_size: int = 64,
     get = lambda k: (probs.get(k, np.zeros(0)), sets.get(k, empty), tasks.get(k, np.zeros(0, str)))  # noqa: E731
 
     test = _breakdown(*get("test"))
-    res: dict[str, Any] = {"name": name, "overall": test["overall"], "ss": test["ss"], "sf": test["sf"]}
-    for k in ("fine", "coarse", "ood"):
+    res: dict[str, Any] = {"name": name, "overall": test["overall"], "ss": test["ss"], "sf": test["sf"],
+                           "branch": test["branch"]}
+    for k in ("fine", "coarse"):
         p, s, _ = get(k)
         res[k] = accuracy(p, s.label)
-    p, s, _ = get("unseen")
-    res["unseen_tasks"] = accuracy(p, s.label)
+    res["ood"] = _paper(*get("ood")[:2])
+    res["unseen_tasks"] = _paper(*get("unseen")[:2])
     res["ood_detail"] = _breakdown(*get("ood")) | {k: accuracy(get(k + "_ood")[0], get(k + "_ood")[1].label)
                                                    for k in ("fine", "coarse")}
     res["unseen_detail"] = _breakdown(*get("unseen")) | {
@@ -124,7 +138,8 @@ def evaluate(critic: Any, store: Any, data: CriticData, *, batch_size: int = 64,
         row = _breakdown(*get("test"), task)
         for k in ("fine", "coarse", "ood", "unseen"):
             p, s, t = get(k)
-            row[k] = accuracy(p[t == task], s.label[t == task])
+            p, s = p[t == task], s.take(np.flatnonzero(t == task))
+            row[k] = accuracy(p, s.label) if k in ("fine", "coarse") else _paper(p, s)
         per_task[task] = row
     res["per_task"] = per_task
 

@@ -61,3 +61,19 @@ def test_one_and_two_view_critics_on_the_same_composite_episodes(tmp_path):
                  "--critic", f"left={left}", "--out", str(tmp_path / "eval"), "--summary", str(summary)]) == 0
     res = json.loads(summary.read_text())
     assert res["both"]["overall"] is not None and res["left"]["overall"] is not None
+
+
+def test_ensemble_members_share_the_split_and_evaluate_as_one_critic(store_dir, tmp_path):
+    common = ["--episodes", str(store_dir), "--tasks", "bar-a", "--resolution", "32", "--max-steps", "3"]
+    a, b, ens = tmp_path / "a", tmp_path / "b", tmp_path / "ens"
+    assert main(["critic", "train", *common, "--out", str(a)]) == 0
+    assert main(["critic", "train", *common, "--out", str(b), "--init-seed", "7"]) == 0
+    assert (a / "split.json").read_text() == (b / "split.json").read_text()  # --seed: the same split
+    assert (a / "model.safetensors").read_bytes() != (b / "model.safetensors").read_bytes()  # other weights
+    assert json.loads((b / "config.json").read_text())["extra"]["train_config"]["seed"] == 7
+    assert main(["critic", "ensemble", "--out", str(ens), f"a={a}", f"b={b}"]) == 0
+    summary = tmp_path / "eval.json"
+    assert main(["critic", "eval", "--episodes", str(store_dir), "--critic", f"ens={ens}", "--critic", f"a={a}",
+                 "--out", str(tmp_path / "eval"), "--summary", str(summary)]) == 0
+    res = json.loads(summary.read_text())
+    assert res["ens"]["overall"] is not None and "branch" in res["ens"]

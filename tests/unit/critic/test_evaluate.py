@@ -1,5 +1,7 @@
 """evaluate(): the output's keys, a hand-checked accuracy, ties, async critics, baselines, the plot."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -12,6 +14,7 @@ from services.critic.evaluate import (
     format_table,
     plot_intervals,
 )
+from services.critic.pairs import BRANCH, NO_INTERVAL, Pairs
 from services.critic.splits import ICSplit, PairConfig, build_critic_data
 
 from .synthetic import make_episode, measured_bar_length, write_store
@@ -65,6 +68,19 @@ def test_hand_checked_accuracy(tiny, tmp_path):
     assert res["per_task"]["u"]["unseen"] == 1.0 and res["per_task"]["u"]["overall"] is None
     assert res["per_interval"] == {"3": 1.0, "4": 1.0, "5": 1.0}
     assert (tmp_path / "p.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_branch_pairs_are_their_own_key_not_part_of_overall(tiny):
+    store, data = tiny
+    # two branch pairs whose label the bar contradicts (the "better" frame has the shorter bar)
+    branch = Pairs.canonical([2, 4], [5, 4], [2, 4], [0, 0], BRANCH, NO_INTERVAL)
+    sets = dict(data.sets, test=Pairs.concat([data.sets["test"], branch]), ood=Pairs.concat([data.sets["ood"], branch]))
+    res = evaluate(BarOracle(), store, dataclasses.replace(data, sets=sets))
+    assert res["branch"] == 0.0
+    assert res["overall"] == pytest.approx((2 + 4.5) / 8)  # as without them: the paper's pairs only
+    assert res["ood"] == pytest.approx(4.5 / 6)
+    assert res["per_task"]["t"]["overall"] == pytest.approx(6.5 / 8) and res["per_task"]["t"]["branch"] == 0.0
+    assert evaluate(BarOracle(), store, data)["branch"] is None
 
 
 def test_accuracy_counts_ties_half():
