@@ -17,8 +17,8 @@ The same observation (push-v3, a held-out initial condition, after 16 steps) is 
 robot sends its camera frame raw (``--image-encoding raw``, the default here; what the load test's robots
 and a robot on a LAN send): the image codec is the robot's choice, not the orchestrator's work. Its cost
 for this frame is measured beside the steps and written as ``image_codec_ms`` (PNG encode at the robot,
-PNG decode in the orchestrator; about 3-6 ms a step together on this machine, most of what the in-process
-overhead was when the bench's robot sent PNG). Writes ``bench/results/overhead.json``.
+PNG decode in the orchestrator: about 1.7 + 1.0 ms for this 128 px frame on this machine, against
+0.1 + 0.1 ms raw). Writes ``bench/results/overhead.json``.
 """
 
 from __future__ import annotations
