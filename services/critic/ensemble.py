@@ -23,10 +23,10 @@ from typing import Any
 import numpy as np
 
 from services.critic.compact import CompactCritic
+from services.critic.compact_train import SPLIT_FILE
 
 FORMAT = "robocritic.critic_ensemble"
 ENSEMBLE_FILE = "ensemble.json"
-SPLIT_FILE = "split.json"
 _EPS = 1e-15  # clip before logit: a member's sigmoid can round to exactly 0 or 1
 
 

@@ -97,7 +97,7 @@ def _paper(p: np.ndarray, pairs: Pairs) -> float | None:
 
 def _breakdown(p: np.ndarray, pairs: Pairs, tasks: np.ndarray, task: str | None = None) -> dict[str, float | None]:
     m = np.ones(len(pairs), bool) if task is None else tasks == task
-    return {"overall": accuracy(p[m & (pairs.kind != BRANCH)], pairs.label[m & (pairs.kind != BRANCH)]),
+    return {"overall": _paper(p[m], pairs.take(np.flatnonzero(m))),
             "ss": accuracy(p[m & (pairs.kind == SS)], pairs.label[m & (pairs.kind == SS)]),
             "sf": accuracy(p[m & (pairs.kind == SF)], pairs.label[m & (pairs.kind == SF)]),
             "branch": accuracy(p[m & (pairs.kind == BRANCH)], pairs.label[m & (pairs.kind == BRANCH)])}
