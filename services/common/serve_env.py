@@ -11,8 +11,11 @@ default and ~3.5-4 ms over gRPC; a steering step makes three sequential calls (`
   (our model work already has its own thread per deployment).
 * ``RAY_SERVE_LOG_TO_STDERR=0``: no per-request access line on the replicas' stderr (files still get them).
 
-Not set: ``RAY_SERVE_RUN_ROUTER_IN_SEPARATE_LOOP=0`` (the router on the caller's loop). It saves little
-more, and a handle then works from the one event loop that first used it only: used from another it hangs.
+* ``RAY_SERVE_RUN_ROUTER_IN_SEPARATE_LOOP=0``: a handle's router runs on the caller's event loop instead of
+  a loop thread of its own, saving a thread hand-off each way per call (``bench/overhead.py``, side by side
+  in one session: 31.6 -> 24.7 ms of overhead a step, docs/serving.md). The price: a handle then works only
+  from the event loop that first used it (from another it hangs). Every handle call of the orchestrator is
+  made from its gRPC server's one loop, and a replica's (the REST ingress's) from the replica's loop.
 
 They must be in the environment before ``ray.serve`` is imported, in the orchestrator process and in every
 replica: ``apply_serve_env`` sets them for this process (and so for a Ray cluster it starts), and
@@ -33,6 +36,7 @@ FAST_PATH_ENV: dict[str, str] = {
     "RAY_SERVE_USE_GRPC_BY_DEFAULT": "1",
     "RAY_SERVE_RUN_USER_CODE_IN_SEPARATE_THREAD": "0",
     "RAY_SERVE_LOG_TO_STDERR": "0",
+    "RAY_SERVE_RUN_ROUTER_IN_SEPARATE_LOOP": "0",
 }
 
 

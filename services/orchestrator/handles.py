@@ -26,6 +26,7 @@ from ray import serve
 from ray.exceptions import RayTaskError
 from ray.serve.handle import DeploymentHandle, DeploymentResponse
 
+from services.common.obs_fields import ALL, ObservationFields
 from services.common.types import Observation
 from services.worldmodel.deployment import FrameSet
 
@@ -50,11 +51,36 @@ async def _result(response: DeploymentResponse) -> Any:
         raise
 
 
+class _Fields:
+    """The fields a deployment's backend reads, asked once (on the first call) and kept: each step then
+    sends only those (a state-conditioned policy or the simulator gets no camera frames). A deployment
+    that cannot say gets everything."""
+
+    def __init__(self, handle: DeploymentHandle) -> None:
+        self._handle, self._fields, self._lock = handle, None, asyncio.Lock()
+
+    async def keep(self, obs: Observation) -> Observation:
+        if self._fields is None:
+            async with self._lock:
+                if self._fields is None:
+                    self._fields = await self._ask()
+        return self._fields.keep(obs)
+
+    async def _ask(self) -> ObservationFields:
+        try:
+            fields = await _result(self._handle.observation_fields.remote())
+        except AttributeError:  # a deployment without the method (an older app, a stand-in): everything
+            return ALL
+        return fields if isinstance(fields, ObservationFields) else ALL
+
+
 class PolicyHandle:
     def __init__(self, handle: DeploymentHandle) -> None:
         self.handle = handle
+        self._fields = _Fields(handle)
 
     async def sample(self, obs: Observation, n: int, seed: int | None = None) -> np.ndarray:
+        obs = await self._fields.keep(obs)
         return await _result(self.handle.sample.remote(obs, int(n), None if seed is None else int(seed)))
 
 
@@ -64,10 +90,12 @@ class WorldModelHandle:
 
     def __init__(self, handle: DeploymentHandle, *, by_reference: bool = True) -> None:
         self.handle, self.by_reference = handle, by_reference
+        self._fields = _Fields(handle)
 
     async def predict(self, obs: Observation, candidates: np.ndarray,
                       deadline_s: float | None = None) -> FrameSet | np.ndarray:
         cands = np.asarray(candidates)
+        obs = await self._fields.keep(obs)
         # Sent as a wall-clock instant: the request may wait in Serve's router (this process) before a
         # replica takes it, and that wait must count against the time left.
         at = None if deadline_s is None else time.time() + float(deadline_s)

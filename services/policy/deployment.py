@@ -26,6 +26,7 @@ from ray import serve
 from ray.serve import metrics
 
 from services.common.callables import call_model, takes_keyword
+from services.common.obs_fields import ObservationFields, fields_of
 from services.common.replicas import replica_options, timed_request, torch_device
 from services.common.settings import PolicySettings
 from services.common.types import Observation
@@ -135,6 +136,10 @@ class PolicyDeployment:
         self._recent.append(size)
         self._requests += size
         self._m_batch.observe(size)
+
+    def observation_fields(self) -> ObservationFields:
+        """What of an observation the backend reads (the orchestrator sends only that)."""
+        return fields_of(self._policy)
 
     def stats(self) -> dict[str, Any]:
         """Batching figures since start: request count, batch-size histogram, recent sizes, max."""

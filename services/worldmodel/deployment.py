@@ -34,6 +34,7 @@ from ray.serve import metrics
 
 from services.common.callables import call_model, takes_keyword
 from services.common.deadlines import WouldMissDeadline
+from services.common.obs_fields import ObservationFields, fields_of
 from services.common.replicas import replica_options, timed_request
 from services.common.settings import WorldModelSettings
 from services.common.types import Observation
@@ -155,6 +156,10 @@ class WorldModelDeployment:
         """Like ``predict``, but the frames stay in the object store; the reply is a small FrameSet."""
         frames = await self.predict.__wrapped__(self, obs, candidates, deadline_at)
         return FrameSet(ref=ray.put(frames), shape=tuple(int(d) for d in frames.shape), dtype=str(frames.dtype))
+
+    def observation_fields(self) -> ObservationFields:
+        """What of an observation the backend reads (the orchestrator sends only that)."""
+        return fields_of(self._model)
 
     def stats(self) -> dict[str, Any]:
         """Requests served and the backend's recent predict latencies (ms, on the model thread)."""

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from services.common.obs_fields import ObservationFields
 from services.common.types import Observation
 from services.sim.env import camera_names, read_snapshot_header
 from services.sim.pool import ChunkOutcomes, EnvPool
@@ -24,6 +25,8 @@ class SimWorldModel:
     """``workers`` spawned processes roll the K candidates in parallel (0: in this process, on one
     dedicated thread). Synchronous and thread-safe; async callers run it in an executor. Close it (or use
     it as a context manager) to stop the workers."""
+
+    observation_fields = ObservationFields(images=False, extras=(SIM_STATE_KEY,))
 
     def __init__(
         self,

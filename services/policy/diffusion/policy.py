@@ -16,6 +16,7 @@ import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler
 from diffusers.utils.torch_utils import randn_tensor
 
+from services.common.obs_fields import ObservationFields
 from services.common.types import Observation
 from services.policy.diffusion.config import PolicyConfig, SchedulerConfig
 from services.policy.diffusion.model import DiffusionPolicyNet
@@ -64,6 +65,8 @@ def _generator(seed: int | None) -> torch.Generator:
 
 class DiffusionPolicy:
     """Multi-task, state-conditioned Diffusion Policy. ``net`` should hold the EMA weights."""
+
+    observation_fields = ObservationFields(images=False, extras=())  # task + state only
 
     def __init__(
         self,

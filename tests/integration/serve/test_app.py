@@ -32,10 +32,11 @@ from ray import serve  # noqa: E402
 
 from services.app import build_app  # noqa: E402
 from services.common.deadlines import WouldMissDeadline  # noqa: E402
+from services.common.obs_fields import ALL, ObservationFields  # noqa: E402
 from services.common.settings import load_settings  # noqa: E402
 from services.common.types import Observation  # noqa: E402
 from services.critic.factory import register_backend as register_critic  # noqa: E402
-from services.orchestrator.handles import APP_NAME, app_handles  # noqa: E402
+from services.orchestrator.handles import APP_NAME, _Fields, app_handles  # noqa: E402
 from services.orchestrator.steerer import Steerer, StepOptions  # noqa: E402
 from services.policy.factory import register_backend as register_policy  # noqa: E402
 from services.worldmodel.deployment import FrameSet  # noqa: E402
@@ -189,6 +190,26 @@ def test_worldmodel_frames_in_replica_are_real(app):
     assert isinstance(ref.ref, ray.ObjectRef)  # the orchestrator received a reference, not pixels
     assert np.array_equal(_run(ref.resolve()), frames)  # deterministic backend
     assert np.array_equal(ref.fetch(), frames)  # the recording thread's blocking fetch
+
+
+def test_deployments_say_what_of_an_observation_they_read(app):
+    policy, wm, critic = app_handles()
+    assert _run(policy.handle.observation_fields.remote()) == ALL  # FakePolicy declares nothing
+    if HAVE_SIM:  # the simulator reads its snapshot only: the step sends it no camera frames
+        assert _run(wm.handle.observation_fields.remote()) == ObservationFields(images=False, extras=("sim_state",))
+    # A deployment without the verb (the critic has none): Serve's error reads as "send everything".
+    assert _run(_Fields(critic.handle)._ask()) is ALL
+    with_image = Observation(task=TASK, state=app.obs.state, session_id="s0", extras=app.obs.extras,
+                             images={"corner": np.zeros((SIZE, SIZE, 3), np.uint8)})
+    cands = np.random.default_rng(2).uniform(-1, 1, (K, H, 4)).astype(np.float32)
+    a = _run(_run_predict(wm, with_image, cands))
+    b = _run(wm.handle.predict.remote(with_image, cands))
+    assert np.array_equal(a, b)  # the trimmed observation predicts what the whole one does
+
+
+async def _run_predict(wm, obs, cands):
+    frames = await wm.predict(obs, cands)
+    return await frames.resolve() if isinstance(frames, FrameSet) else frames
 
 
 def test_steer_step_through_handles(app):

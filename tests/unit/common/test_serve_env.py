@@ -9,8 +9,8 @@ from services.common.settings import load_settings
 def test_fast_path_is_on_by_default_and_can_be_turned_off():
     assert serve_env(load_settings(environ={})) == FAST_PATH_ENV
     assert FAST_PATH_ENV["RAY_SERVE_USE_GRPC_BY_DEFAULT"] == "1"
-    # The router-on-the-caller's-loop knob hangs a handle used from a second loop: not part of it.
-    assert "RAY_SERVE_RUN_ROUTER_IN_SEPARATE_LOOP" not in FAST_PATH_ENV
+    # The router on the caller's loop: every handle call of the orchestrator comes from one loop.
+    assert FAST_PATH_ENV["RAY_SERVE_RUN_ROUTER_IN_SEPARATE_LOOP"] == "0"
     off = load_settings(environ={}, overrides={"orchestrator": {"serve_fast_path": False}})
     assert serve_env(off) == {}
 

@@ -1,8 +1,13 @@
+import asyncio
+
+import numpy as np
 import pytest
 
 ray = pytest.importorskip("ray")
 
-from services.orchestrator.handles import frames_by_reference  # noqa: E402
+from services.common.obs_fields import ObservationFields  # noqa: E402
+from services.common.types import Observation  # noqa: E402
+from services.orchestrator.handles import PolicyHandle, frames_by_reference  # noqa: E402
 
 
 def test_explicit_settings_win():
@@ -17,3 +22,53 @@ def test_auto_goes_by_value_only_on_a_one_node_cluster_this_process_runs(monkeyp
     assert frames_by_reference("auto", joined=True) is True  # a joined cluster may span nodes, or gain them
     monkeypatch.setattr(ray, "nodes", lambda: [node, dict(node)])
     assert frames_by_reference("auto", joined=False) is True
+
+
+class _Verb:
+    def __init__(self, fn):
+        self.fn = fn
+
+    def remote(self, *args):
+        return self.fn(*args)
+
+
+class _StandIn:
+    """A handle-shaped object: ``observation_fields`` and ``sample`` verbs whose ``remote`` returns a coroutine."""
+
+    def __init__(self, fields=None):
+        self.asked, self.seen = 0, []
+        if fields is not None:
+            async def ask():
+                self.asked += 1
+                return fields
+
+            self.observation_fields = _Verb(ask)
+
+        async def sample(obs, n, seed):
+            self.seen.append(obs)
+            return np.zeros((n, 2, 1), np.float32)
+
+        self.sample = _Verb(sample)
+
+
+def _obs():
+    return Observation(task="t", state=np.zeros(3, np.float32), images={"c": np.zeros((4, 4, 3), np.uint8)},
+                       extras={"sim_state": np.ones(2)})
+
+
+def test_policy_handle_sends_only_what_the_backend_reads_and_asks_once():
+    stand_in = _StandIn(ObservationFields(images=False, extras=()))
+    policy = PolicyHandle(stand_in)
+
+    async def steps():
+        await asyncio.gather(*(policy.sample(_obs(), 2) for _ in range(3)))
+
+    asyncio.run(steps())
+    assert stand_in.asked == 1
+    assert [(o.images, o.extras) for o in stand_in.seen] == [({}, {})] * 3
+
+
+def test_a_deployment_that_cannot_say_gets_everything():
+    stand_in = _StandIn()
+    asyncio.run(PolicyHandle(stand_in).sample(_obs(), 2))
+    assert list(stand_in.seen[0].images) == ["c"] and list(stand_in.seen[0].extras) == ["sim_state"]
