@@ -116,8 +116,8 @@ class PairConfig:
     # Training S-F pairs start where the two rollouts' frames first differ by this much (mean |diff|,
     # 0-255; 0 = every t, the paper). Evaluation sets always keep every t.
     sf_train_min_diff: float = 0.0
-    ss_sf_ratio: float | None = 1.0  # the paper's balancing; None = off
-    balance_eval: bool = True  # balance test/ood/unseen too, so "overall" mixes kinds as training does
+    ss_sf_ratio: float | None = 1.0  # training's #S-S : #S-F (1 = the paper's balancing); None = off
+    balance_eval: bool = True  # balance val/test/ood/unseen too, at 1 : 1 whatever ss_sf_ratio is
     use_branch: bool = False
     # Rules whose pairs the critic trains on; evaluation sets always use every rule. ("ss",) is the
     # paper's success-only ablation: trained without success-failure pairs, tested on both kinds.
@@ -194,7 +194,10 @@ def build_critic_data(store: Sequence[Any], cfg: PairConfig | None = None, split
             counts = counts_table(store, raw, [i for i in eps if i in traj])
             raw = sf_from_divergence(raw, lambda i: store.read_array(i, "frames"), cfg.sf_train_min_diff)
         if name == "train" or cfg.balance_eval:
-            raw = balance(store, raw, cfg.ss_sf_ratio, seed=cfg.seed + 101 * k + 1)
+            # Training mixes the kinds at ss_sf_ratio; val and the evaluation sets at the paper's 1 : 1,
+            # so what a critic is selected and scored on does not depend on the mix it trained with.
+            ratio = cfg.ss_sf_ratio if name == "train" or cfg.ss_sf_ratio is None else 1.0
+            raw = balance(store, raw, ratio, seed=cfg.seed + 101 * k + 1)
         sets[name] = randomize_order(raw, seed=cfg.seed + 101 * k + 2)
         if name in ("test", "ood", "unseen"):
             suffix = "" if name == "test" else f"_{name}"

@@ -193,6 +193,15 @@ def test_divergence_filter_applies_to_training_pairs_only(bars):
         assert np.array_equal(cut.sets[name].canonical_keys(), plain.sets[name].canonical_keys())
 
 
+def test_training_ratio_changes_the_training_mix_only(bars):
+    even = build_critic_data(bars, PairConfig(tasks=("bar-a",), seed=1))
+    more_sf = build_critic_data(bars, PairConfig(tasks=("bar-a",), seed=1, ss_sf_ratio=0.5))
+    tr = more_sf.sets["train"]
+    assert np.sum(tr.kind == SF) == 2 * np.sum(tr.kind == SS) > 0  # #S-S : #S-F = 0.5 : 1
+    for name in ("val", "test", "ood"):  # selected and scored at the paper's 1 : 1 whatever the training mix
+        assert np.array_equal(more_sf.sets[name].canonical_keys(), even.sets[name].canonical_keys())
+
+
 def test_pairset_materialises_lazily(bars):
     raw = randomize_order(success_failure_pairs(bars, start=1), seed=0)
     ps = PairSet(bars, raw)
