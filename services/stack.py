@@ -37,9 +37,11 @@ def embedded_steerer(settings: Any) -> Steerer:
     from services.policy.factory import make_policy
     from services.worldmodel.factory import make_worldmodel
 
+    critic = make_critic(settings.critic.backend, settings.critic.path or None)
+    if hasattr(critic, "check_camera"):  # a camera the critic was not trained on fails here, not every step
+        critic.check_camera(settings.worldmodel.camera)
     policy = make_policy(settings.policy.backend, settings.policy.path or None)
     worldmodel = make_worldmodel(settings.worldmodel)
-    critic = make_critic(settings.critic.backend, settings.critic.path or None)
     return Steerer(policy, worldmodel, critic, StepOptions.from_settings(settings.steering))
 
 

@@ -61,7 +61,7 @@ class WorldModelSettings(_Section):
     path: str = ""
     # Simulator worker processes for the K candidates; 0 = in process (best on 2 cores, measured).
     workers: int = Field(0, ge=0)
-    camera: str = "corner"
+    camera: str = "corner+gripperPOV"  # the embedded critic's two cameras (services/assets/critic)
     image_size: int = Field(128, ge=16)
     num_replicas: int = Field(1, ge=1)
     num_cpus: float = Field(0.5, gt=0)

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 import torch
 
-from services.common.settings import DEFAULT_ASSETS
 from services.critic.compact import (
     CONFIG_FILE,
     WEIGHTS_FILE,
@@ -239,31 +238,3 @@ def test_a_checkpoint_from_before_views_loads_as_one_view(tmp_path):
     assert back.config == critic.config and back.config.frame_views == 1
     a, b = _frames(4, seed=9), _frames(4, seed=10)
     assert np.array_equal(back.compare("t", a, b), critic.compare("t", a, b))
-
-
-def _input_before_views(frames, resolution):
-    # to_input as it was before camera views existed: the reference the embedded critic must still match.
-    x = torch.as_tensor(frames).permute(0, 3, 1, 2).float().div_(255.0)
-    if x.shape[-2:] != (resolution, resolution):
-        x = torch.nn.functional.interpolate(x, size=(resolution, resolution), mode="bilinear", antialias=True,
-                                            align_corners=False)
-    return x.sub_(0.5).div_(0.25)
-
-
-def test_embedded_critic_is_unchanged_and_matches_its_cropped_two_view_self():
-    critic = CompactCritic.load(DEFAULT_ASSETS / "critic")
-    cfg = critic.config
-    assert (cfg.camera, cfg.frame_views, cfg.views, cfg.map_size) == ("", 1, (), (8, 8))
-    task = cfg.tasks[0]
-    for size in (128, 96):
-        a, b = _frames(3, size=size, seed=11), _frames(3, size=size, seed=12)
-        a[:, 0, 0, 0], b[:, 0, 0, 0] = 0, 255  # a < b bytewise: compare runs (a, b) unswapped (see compact.py)
-        with torch.no_grad():
-            logits = critic.net(_input_before_views(a, 128), _input_before_views(b, 128),
-                                critic.task_ids([task] * 3)).double().numpy()
-        assert np.array_equal(critic.compare(task, a, b), 1.0 / (1.0 + np.exp(-logits)))
-    net = CompactNet(dataclasses.replace(cfg, **TWO, views=(0,)))
-    net.load_state_dict(critic.net.state_dict())
-    cropped = CompactCritic(net)
-    a2, b2 = _frames(3, size=128, views=2, seed=13), _frames(3, size=128, views=2, seed=14)
-    assert np.array_equal(cropped.compare(task, a2, b2), critic.compare(task, a2[:, :, :128], b2[:, :, :128]))

@@ -87,3 +87,22 @@ def test_members_must_take_the_same_frames_and_bad_folders_are_refused(tmp_path)
         ens.check_camera("corner")
     with pytest.raises(ValueError, match="camera view"):
         ens.compare("t", _frames(2, 1), _frames(2, 2))
+
+
+def test_the_embedded_default_is_a_two_camera_ensemble_for_the_default_camera():
+    from services.common.settings import DEFAULT_ASSETS, load_settings
+
+    settings = load_settings(environ={})
+    critic = make_critic(settings.critic.backend, settings.critic.path)
+    assert isinstance(critic, EnsembleCritic) and settings.critic.path == str(DEFAULT_ASSETS / "critic")
+    assert len(critic.members) == 2 and isinstance(critic, IndexedCritic)
+    critic.check_camera(settings.worldmodel.camera)  # what the default world model renders
+    with pytest.raises(ValueError, match="camera"):
+        critic.check_camera("corner")
+    splits = {(DEFAULT_ASSETS / "critic" / m / "split.json").read_text() for m in ("two_view", "corner_only")}
+    assert len(splits) == 1  # members trained on one IC split: held-out ICs are held out for both
+    task = critic.members[0].config.tasks[0]
+    a, b = (np.random.default_rng(s).integers(0, 256, (3, 128, 256, 3), dtype=np.uint8) for s in (1, 2))
+    p = critic.compare(task, a, b)
+    assert p.shape == (3,) and np.all((p > 0) & (p < 1))
+    np.testing.assert_allclose(p + critic.compare(task, b, a), 1.0, atol=1e-12)
