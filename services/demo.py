@@ -188,11 +188,22 @@ def print_table(result: dict[str, Any]) -> None:
           f"{result['protocol']['deadline_s']:.0f} s)")
 
 
+def missing_model(settings: Any) -> str | None:
+    """The message for a policy or critic path that holds no trained model, else None."""
+    from services.critic.named import is_critic_folder
+
+    if not (Path(settings.policy.path) / "config.json").is_file():
+        return f"no trained policy at {settings.policy.path} (settings policy.path)"
+    if not is_critic_folder(settings.critic.path):
+        return f"no trained critic at {settings.critic.path} (settings critic.path)"
+    return None
+
+
 def run(args: argparse.Namespace, settings: Any) -> int:
-    for name, section in (("policy", settings.policy), ("critic", settings.critic)):
-        if not (Path(section.path) / "config.json").is_file():
-            print(f"robocritic demo: no trained {name} at {section.path} (settings {name}.path)", file=sys.stderr)
-            return 2
+    missing = missing_model(settings)
+    if missing:
+        print(f"robocritic demo: {missing}", file=sys.stderr)
+        return 2
     from services.sim.tasks import TASK_DESCRIPTIONS
 
     unknown = sorted(set(args.tasks) - set(TASK_DESCRIPTIONS))

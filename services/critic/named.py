@@ -6,6 +6,11 @@ from collections.abc import Sequence
 from pathlib import Path
 
 
+def is_critic_folder(path: str | Path) -> bool:
+    """A compact checkpoint (config.json) or an ensemble of them (ensemble.json)."""
+    return any((Path(path) / f).is_file() for f in ("config.json", "ensemble.json"))
+
+
 def parse_named(items: Sequence[str], first: str = "full") -> dict[str, str]:
     """NAME=CKPT pairs in order; a bare CKPT is named ``first`` (first item) or ``criticN``. Raises
     ValueError naming the argument when a name is empty, repeated, or a checkpoint has no config.json
@@ -19,6 +24,6 @@ def parse_named(items: Sequence[str], first: str = "full") -> dict[str, str]:
             raise ValueError(f"--critic: expected [NAME=]CKPT with distinct names, got {item!r}")
         out[name] = path
     for name, path in out.items():
-        if not any((Path(path) / f).is_file() for f in ("config.json", "ensemble.json")):
+        if not is_critic_folder(path):
             raise ValueError(f"--critic {name}: no checkpoint at {path}")
     return out

@@ -19,7 +19,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from services.critic.named import parse_named
+from services.critic.named import is_critic_folder, parse_named
 from services.sim.tasks import DEFAULT_TASKS, EVAL_ICS
 
 
@@ -39,7 +39,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def _critics(args: argparse.Namespace, settings: Any) -> dict[str, str]:
     items = list(args.critic) or [f"full={settings.critic.path}"] + [
         f"{name}={path}" for name, path in (("success_only", "data/critic_success_only"), ("branch", "data/critic_branch"))
-        if (Path(path) / "config.json").is_file()]
+        if is_critic_folder(path)]
     return parse_named(items)
 
 

@@ -1,11 +1,12 @@
 """The demo's report arithmetic (services/demo.py summarise): per-task rates, mean delta, fallback rate over
-steered re-plans, latency percentiles over steps, and JSON without NaN."""
+steered re-plans, latency percentiles over steps, and JSON without NaN; the trained-model check."""
 
 import json
 
 import pytest
 
-from services.demo import summarise
+from services.common.settings import load_settings
+from services.demo import missing_model, summarise
 from services.sim.runner import EpisodeResult
 
 
@@ -38,3 +39,11 @@ def test_one_seed_has_no_standard_error():
     assert out["tasks"]["a"]["base_se"] is None and out["tasks"]["a"]["steered_se"] is None
     assert out["step_latency_ms"]["p50"] is None  # no steps timed
     json.dumps(out, allow_nan=False)
+
+
+def test_the_embedded_models_are_found_and_a_missing_one_is_named(tmp_path):
+    assert missing_model(load_settings(environ={})) is None  # the bundled policy and critic ensemble
+    empty = load_settings(environ={}, overrides={"critic": {"path": str(tmp_path)}})
+    assert missing_model(empty) == f"no trained critic at {tmp_path} (settings critic.path)"
+    (tmp_path / "ensemble.json").write_text("{}")
+    assert missing_model(empty) is None

@@ -1,6 +1,5 @@
 """Compact critic: protocol, exact antisymmetry, checkpoint round trip, training on the bar task."""
 
-import dataclasses
 import json
 import time
 
@@ -13,7 +12,6 @@ from services.critic.compact import (
     WEIGHTS_FILE,
     CompactConfig,
     CompactCritic,
-    CompactNet,
     to_input,
 )
 from services.critic.compact_train import LOG_FILE, AugmentConfig, TrainConfig, augment_pair, train_compact
