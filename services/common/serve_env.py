@@ -12,8 +12,9 @@ default and ~3.5-4 ms over gRPC; a steering step makes three sequential calls (`
 * ``RAY_SERVE_LOG_TO_STDERR=0``: no per-request access line on the replicas' stderr (files still get them).
 
 * ``RAY_SERVE_RUN_ROUTER_IN_SEPARATE_LOOP=0``: a handle's router runs on the caller's event loop instead of
-  a loop thread of its own, saving a thread hand-off each way per call (``bench/overhead.py``, side by side
-  in one session: 31.6 -> 24.7 ms of overhead a step, docs/serving.md). The price: a handle then works only
+  a loop thread of its own, saving a thread hand-off each way per call (``bench/overhead.py``, side by side:
+  31.6 -> 24.7 ms of overhead a step in one pair of runs, 25.1 -> 24.8 in another; docs/serving.md). The
+  price: a handle then works only
   from the event loop that first used it (from another it hangs). Every handle call of the orchestrator is
   made from its gRPC server's one loop, and a replica's (the REST ingress's) from the replica's loop.
 
