@@ -14,9 +14,9 @@ default and ~3.5-4 ms over gRPC; a steering step makes three sequential calls (`
 * ``RAY_SERVE_RUN_ROUTER_IN_SEPARATE_LOOP=0``: a handle's router runs on the caller's event loop instead of
   a loop thread of its own, saving a thread hand-off each way per call (``bench/overhead.py``, side by side:
   31.6 -> 24.7 ms of overhead a step in one pair of runs, 25.1 -> 24.8 in another; docs/serving.md). The
-  price: a handle then works only
-  from the event loop that first used it (from another it hangs). Every handle call of the orchestrator is
-  made from its gRPC server's one loop, and a replica's (the REST ingress's) from the replica's loop.
+  price: a handle then works only from the event loop that first used it (from another it hangs). Every
+  handle call of the orchestrator is made from its gRPC server's one loop, and a replica's (the REST
+  ingress's) from the replica's loop.
 
 They must be in the environment before ``ray.serve`` is imported, in the orchestrator process and in every
 replica: ``apply_serve_env`` sets them for this process (and so for a Ray cluster it starts), and
@@ -33,11 +33,12 @@ from typing import Any
 
 log = logging.getLogger(__name__)
 
+ROUTER_ON_CALLER_LOOP = "RAY_SERVE_RUN_ROUTER_IN_SEPARATE_LOOP"
 FAST_PATH_ENV: dict[str, str] = {
     "RAY_SERVE_USE_GRPC_BY_DEFAULT": "1",
     "RAY_SERVE_RUN_USER_CODE_IN_SEPARATE_THREAD": "0",
     "RAY_SERVE_LOG_TO_STDERR": "0",
-    "RAY_SERVE_RUN_ROUTER_IN_SEPARATE_LOOP": "0",
+    ROUTER_ON_CALLER_LOOP: "0",
 }
 
 

@@ -24,6 +24,7 @@ import numpy as np
 import ray
 from ray import serve
 from ray.exceptions import RayTaskError
+from ray.serve.exceptions import RayServeException
 from ray.serve.handle import DeploymentHandle, DeploymentResponse
 
 from services.common.obs_fields import ALL, ObservationFields
@@ -69,8 +70,12 @@ class _Fields:
     async def _ask(self) -> ObservationFields:
         try:
             fields = await _result(self._handle.observation_fields.remote())
-        except AttributeError:  # a deployment without the method (an older app, a stand-in): everything
+        except AttributeError:  # a stand-in handle without the verb
             return ALL
+        except RayServeException as exc:  # a deployment without it (an app built before it): everything
+            if "does not exist" in str(exc):  # Serve 2.61's words; tests/integration/serve/test_app.py checks
+                return ALL
+            raise
         return fields if isinstance(fields, ObservationFields) else ALL
 
 

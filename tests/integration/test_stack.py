@@ -94,9 +94,9 @@ def test_rest_critic_on_the_embedded_stack(stack):
     import httpx
     from PIL import Image
 
-    def png(value: int) -> str:
+    def png(value: int, width: int = 128) -> str:  # the embedded critic's two camera views side by side
         buf = io.BytesIO()
-        Image.fromarray(np.full((64, 64, 3), value, np.uint8)).save(buf, format="PNG")
+        Image.fromarray(np.full((64, width, 3), value, np.uint8)).save(buf, format="PNG")
         return base64.b64encode(buf.getvalue()).decode()
 
     with httpx.Client(base_url=stack.url, timeout=30) as c:
@@ -108,6 +108,9 @@ def test_rest_critic_on_the_embedded_stack(stack):
         assert 0.0 <= body["prob_b_better"] <= 1.0
         bad = c.post("/v1/critic/compare", json={"task": "push-v3", "a": {"data": png(10)}})
         assert bad.status_code == 422
+        one_view = c.post("/v1/critic/compare",
+                          json={"task": "push-v3", "a": {"data": png(10, 64)}, "b": {"data": png(200, 64)}})
+        assert one_view.status_code == 422 and "2 camera view(s)" in one_view.text
 
 
 def test_serve_command_stops_cleanly_on_sigterm(tmp_path):

@@ -40,7 +40,8 @@ def test_collect_records_labelled_rollouts(workdir, policy_dir, capsys):
     store = EpisodeStore(out)
     assert len(store) == 2 and {m.seed for m in store} == {0, 1}
     ep = store.load(0)
-    assert ep.frames.shape[1:] == (128, 128, 3) and ep.frames.std() > 0
+    assert ep.frames.shape[1:] == (128, 256, 3) and ep.frames.std() > 0  # the default two cameras side by side
+    assert ep.meta["camera"] == "corner+gripperPOV"
     assert ep.frame_stride == 5 and ep.length <= json.loads((policy_dir / "demo_stats.json").read_text())[TASK][
         "mean_demo_length"] * 1.5 + 1
     counts = json.loads(capsys.readouterr().out)["episodes"][TASK]
@@ -78,7 +79,7 @@ def test_collect_branch_records_labelled_candidates(workdir, policy_dir):
         groups.setdefault(m.meta["group"], []).append(m.meta["candidate"])
     assert all(sorted(v) == [0, 1, 2] for v in groups.values())  # K candidates per re-plan
     ep = store.load(0)
-    assert ep.length == 32 and ep.frames.shape == (2, 128, 128, 3) and list(ep.frame_steps) == [0, 32]
+    assert ep.length == 32 and ep.frames.shape == (2, 128, 256, 3) and list(ep.frame_steps) == [0, 32]
     assert 0.0 <= ep.meta["progress"] <= 1.0
     # The three candidates of a re-plan start from one snapshot but end apart.
     first = [store.load(i) for i, m in enumerate(metas) if m.meta["group"] == metas[0].meta["group"]]

@@ -135,7 +135,8 @@ def app(tmp_path_factory):
     settings = load_settings(environ={}, overrides={
         "steering": {"num_samples": N, "num_candidates": K, "horizon": H, "execute_steps": 16},
         "policy": {"backend": "fake", "path": "", "max_batch_size": 8, "batch_wait_timeout_s": 0.02},
-        "worldmodel": {"backend": "sim" if HAVE_SIM else "paint", "workers": 0, "image_size": SIZE},
+        "worldmodel": {"backend": "sim" if HAVE_SIM else "paint", "workers": 0, "image_size": SIZE,
+                       "camera": "corner"},  # one view: the tiny VLM critic takes any frame
         "critic": {"backend": "tiny-vlm", "path": str(ckpt), "max_batch_size": 8, "batch_wait_timeout_s": 0.02},
         "http": {"max_body_bytes": 1 << 20},
     })
