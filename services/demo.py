@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from services.common.net import free_port
+from services.critic.named import is_critic_folder
 from services.sim.tasks import DEFAULT_TASKS, EVAL_ICS
 
 READY_PREFIX = "robocritic serve: ready"
@@ -190,8 +191,6 @@ def print_table(result: dict[str, Any]) -> None:
 
 def missing_model(settings: Any) -> str | None:
     """The message for a policy or critic path that holds no trained model, else None."""
-    from services.critic.named import is_critic_folder
-
     if not (Path(settings.policy.path) / "config.json").is_file():
         return f"no trained policy at {settings.policy.path} (settings policy.path)"
     if not is_critic_folder(settings.critic.path):

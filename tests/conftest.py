@@ -9,8 +9,8 @@ Ray Serve stack: its ``apply_serve_env`` sets the knob, since this process leave
 
 import os
 
-from services.common.serve_env import FAST_PATH_ENV, ROUTER_ON_CALLER_LOOP
+from services.common.serve_env import FAST_PATH_ENV, ROUTER_LOOP_VAR
 
 for _k, _v in {**FAST_PATH_ENV, "RAY_AUTH_MODE": "disabled"}.items():
-    if _k != ROUTER_ON_CALLER_LOOP:
+    if _k != ROUTER_LOOP_VAR:
         os.environ.setdefault(_k, _v)

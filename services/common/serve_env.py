@@ -33,12 +33,12 @@ from typing import Any
 
 log = logging.getLogger(__name__)
 
-ROUTER_ON_CALLER_LOOP = "RAY_SERVE_RUN_ROUTER_IN_SEPARATE_LOOP"
+ROUTER_LOOP_VAR = "RAY_SERVE_RUN_ROUTER_IN_SEPARATE_LOOP"  # "0": the router on the caller's loop
 FAST_PATH_ENV: dict[str, str] = {
     "RAY_SERVE_USE_GRPC_BY_DEFAULT": "1",
     "RAY_SERVE_RUN_USER_CODE_IN_SEPARATE_THREAD": "0",
     "RAY_SERVE_LOG_TO_STDERR": "0",
-    ROUTER_ON_CALLER_LOOP: "0",
+    ROUTER_LOOP_VAR: "0",
 }
 
 
