@@ -253,6 +253,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--sf-min-diff", type=float, default=0.0, metavar="D",
                    help="training S-F pairs start where the two rollouts' frames first differ by D (mean absolute "
                         "pixel difference, 0-255; default 0: every t, as the paper); evaluation keeps every t")
+    p.add_argument("--split-from", default=None, metavar="CRITIC",
+                   help="keep the IC split of this critic folder (or split.json) and split only the ICs it does "
+                        "not know: after adding rollouts, the earlier held-out ICs stay held out")
+    p.add_argument("--cache-gb", type=float, default=1.0,
+                   help="decoded frames kept in memory (GiB); a training set that fits is read from disk once")
     p.add_argument("--views", nargs="+", type=int, default=None, metavar="I",
                    help="train on these views of multi-camera frames only, e.g. 0 = the first camera of "
                         "'corner+gripperPOV' (default: all)")
@@ -273,21 +278,30 @@ def store_camera(store: Any) -> tuple[str, int]:
 
 def run(args: argparse.Namespace, settings: Any = None) -> int:
     from services.critic.pairs import format_counts
-    from services.critic.splits import PairConfig, build_critic_data
+    from services.critic.splits import ICSplit, PairConfig, build_critic_data
     from services.sim.dataset import EpisodeStore
 
     store = EpisodeStore(args.episodes)
     if len(store) == 0:
         print(f"critic train: no episodes in {args.episodes} (--episodes)", file=sys.stderr)
         return 2
+    keep = None
+    if args.split_from:
+        path = Path(args.split_from)
+        path = path / SPLIT_FILE if path.is_dir() else path
+        try:
+            keep = ICSplit.from_json(path.read_text())
+        except (OSError, ValueError, TypeError) as exc:
+            print(f"critic train: --split-from {args.split_from}: no readable IC split ({exc})", file=sys.stderr)
+            return 2
     torch.set_num_threads(1)
     pcfg = PairConfig(tasks=tuple(args.tasks) if args.tasks else None, seed=args.seed, use_branch=args.branch,
                       ss_sf_ratio=args.ratio if args.ratio > 0 else None,
                       train_rules=("ss",) if args.success_only else ("ss", "sf"), sf_train_min_diff=args.sf_min_diff)
-    data = build_critic_data(store, pcfg)
+    data = build_critic_data(store, pcfg, keep=keep)
     print(format_counts(data.counts))
     print({k: len(v) for k, v in data.sets.items()})
-    cache = FrameCache(store)
+    cache = FrameCache(store, max_bytes=int(args.cache_gb * (1 << 30)))
     train = PairSet(store, data.sets["train"], cache=cache)
     val = PairSet(store, data.sets["val"], cache=cache)
     seed = args.seed if args.init_seed is None else args.init_seed

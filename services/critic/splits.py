@@ -73,32 +73,57 @@ class ICSplit:
 
 def split_ics(store: Sequence[Any], episodes: Iterable[int] | None = None, *, val_frac: float = 0.1,
               test_frac: float = 0.2, ood_frac: float = 0.2,
-              placement: Callable[[np.ndarray], float] = object_x, seed: int = 0) -> ICSplit:
+              placement: Callable[[np.ndarray], float] = object_x, seed: int = 0,
+              keep: ICSplit | None = None) -> ICSplit:
     """Per task: the ``ood_frac`` ICs with the largest ``placement(states[0])`` -> "ood"; of the rest
     (shuffled), ``test_frac`` / ``val_frac`` of the task's ICs -> "test" / "val", the others -> "train"
-    (at least one). Fractions are rounded per task. Reads one ``states`` array per IC."""
+    (at least one). Fractions are rounded per task. Reads one ``states`` array per IC.
+
+    ``keep``: an earlier split whose ICs stay where they were; only the ICs it does not know are split.
+    Growing a store this way never moves a held-out IC into training, so a critic retrained on more
+    rollouts is still scored on starts it has never seen, and on the very pairs the earlier critic was
+    scored on. OOD keeps its meaning: a new IC whose object lies at or past the nearest kept OOD IC of
+    its task (and past every kept ID IC) is OOD; the other new ICs are shuffled into test / val / train by the fractions above."""
     eps = select_episodes(store, episodes)
     first: dict[tuple[str, int], int] = {}
     for i in eps:
         first.setdefault((store[i].task, store[i].ic), i)
+    kept = {k: side for k, side in keep.assignment.items() if k in first} if keep is not None else {}
     by_task: dict[str, list[int]] = {}
     for task, ic in first:
-        by_task.setdefault(task, []).append(ic)
+        if (task, ic) not in kept:
+            by_task.setdefault(task, []).append(ic)
     rng = np.random.default_rng(seed)
-    out: dict[tuple[str, int], str] = {}
+    out: dict[tuple[str, int], str] = dict(kept)
+
+    def where(task: str, ic: int) -> float:
+        return placement(np.asarray(store.read_array(first[(task, ic)], "states")[0]))
+
     for task in sorted(by_task):
         ics = sorted(by_task[task])
-        if ood_frac > 0:
-            key = {ic: placement(np.asarray(store.read_array(first[(task, ic)], "states")[0])) for ic in ics}
+        kept_ood = [ic for (t, ic), side in kept.items() if t == task and side == "ood"]
+        if kept_ood:
+            # Past the kept ID range and at or past the nearest kept OOD IC (a task whose placement
+            # key does not vary has no placement OOD to extend: its new ICs are all ID).
+            edge = min(where(task, ic) for ic in kept_ood)
+            top = max((where(t, ic) for (t, ic), side in kept.items() if t == task and side != "ood"),
+                      default=-np.inf)
+            ood = [ic for ic in ics if where(task, ic) >= edge and where(task, ic) > top]
+            ics = [ic for ic in ics if ic not in ood]
+        elif ood_frac > 0 and ics:
+            key = {ic: where(task, ic) for ic in ics}
             ics = sorted(ics, key=lambda ic: (key[ic], ic))
-        n = len(ics)
-        n_ood = min(round(ood_frac * n), n - 1)
-        rest = np.asarray(ics[: n - n_ood], dtype=np.int64)
-        for ic in ics[n - n_ood :]:
+            n_ood = min(round(ood_frac * len(ics)), len(ics) - 1)
+            ood, ics = ics[len(ics) - n_ood :], ics[: len(ics) - n_ood]
+        else:
+            ood = []
+        for ic in ood:
             out[(task, ic)] = "ood"
+        n = len(ics) + len(ood)
+        rest = np.asarray(ics, dtype=np.int64)
         rest = rest[rng.permutation(len(rest))]
-        n_test = min(round(test_frac * n), len(rest) - 1)
-        n_val = min(round(val_frac * n), len(rest) - 1 - n_test)
+        n_test = max(min(round(test_frac * n), len(rest) - 1), 0)
+        n_val = max(min(round(val_frac * n), len(rest) - 1 - n_test), 0)
         for j, ic in enumerate(rest.tolist()):
             out[(task, ic)] = "test" if j < n_test else "val" if j < n_test + n_val else "train"
     return ICSplit(out)
@@ -168,9 +193,11 @@ def _rule_pairs(store, eps, cfg: PairConfig, seed: int, rules: tuple[str, ...] =
     return Pairs.concat(parts)
 
 
-def build_critic_data(store: Sequence[Any], cfg: PairConfig | None = None, split: ICSplit | None = None) -> CriticData:
+def build_critic_data(store: Sequence[Any], cfg: PairConfig | None = None, split: ICSplit | None = None,
+                      keep: ICSplit | None = None) -> CriticData:
     """Split ICs, build the three rules per split, balance, present in random order. Every set is
-    seeded from ``cfg.seed`` (and its name), so the same store + config gives the same pairs."""
+    seeded from ``cfg.seed`` (and its name), so the same store + config gives the same pairs.
+    ``split``: use this split as it is; ``keep``: extend this one to the store's new ICs (``split_ics``)."""
     cfg = cfg or PairConfig()
     all_eps = select_episodes(store, kinds=cfg.kinds)
     if cfg.use_branch and cfg.kinds is not None and cfg.branch_kind not in cfg.kinds:
@@ -182,7 +209,7 @@ def build_critic_data(store: Sequence[Any], cfg: PairConfig | None = None, split
     traj = {i for i in all_eps if store[i].kind != cfg.branch_kind}
     if split is None:  # from whole trajectories: a branch episode's states[0] is its snapshot, not the reset
         split = split_ics(store, [i for i in seen if i in traj], val_frac=cfg.val_frac,
-                          test_frac=cfg.test_frac, ood_frac=cfg.ood_frac, seed=cfg.seed)
+                          test_frac=cfg.test_frac, ood_frac=cfg.ood_frac, seed=cfg.seed, keep=keep)
     sets: dict[str, Pairs] = {}
     counts: dict[str, dict[str, int]] = {}
     groups = {name: split.episodes(store, name, seen) for name in ("train", "val", "test", "ood")}

@@ -77,3 +77,15 @@ def test_ensemble_members_share_the_split_and_evaluate_as_one_critic(store_dir, 
                  "--out", str(tmp_path / "eval"), "--summary", str(summary)]) == 0
     res = json.loads(summary.read_text())
     assert res["ens"]["overall"] is not None and "branch" in res["ens"]
+
+
+def test_train_keeps_an_earlier_critics_split(store_dir, tmp_path, capsys):
+    common = ["--episodes", str(store_dir), "--tasks", "bar-a", "--resolution", "32", "--max-steps", "2"]
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert main(["critic", "train", *common, "--out", str(a), "--seed", "0"]) == 0
+    assert main(["critic", "train", *common, "--out", str(b), "--seed", "5", "--split-from", str(a),
+                 "--cache-gb", "0.01"]) == 0
+    assert (a / "split.json").read_text() == (b / "split.json").read_text()  # seed 5 alone would split anew
+    capsys.readouterr()
+    assert main(["critic", "train", *common, "--out", str(tmp_path / "c"), "--split-from", str(tmp_path)]) == 2
+    assert "--split-from" in capsys.readouterr().err

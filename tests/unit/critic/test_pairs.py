@@ -27,7 +27,7 @@ from services.critic.pairs import (
 from services.critic.pairset import PairSet
 from services.critic.splits import ICSplit, PairConfig, build_critic_data, split_ics
 
-from .synthetic import make_episode, write_store
+from .synthetic import bar_store, make_episode, write_store
 
 
 @pytest.fixture
@@ -243,3 +243,29 @@ def test_branch_episodes_in_a_rollout_store_feed_only_the_branch_rule(tmp_path):
     used = set(np.concatenate([tr.ep_a[tr.kind == BRANCH], tr.ep_b[tr.kind == BRANCH]]).tolist())
     assert used and used <= branch_eps
     assert not branch_eps & set(np.concatenate([tr.ep_a[tr.kind != BRANCH], tr.ep_b[tr.kind != BRANCH]]).tolist())
+
+
+def test_a_grown_store_keeps_the_earlier_split_and_extends_ood_past_it(tmp_path):
+    big = bar_store(tmp_path / "big", tasks=("bar-a",), n_ics=20, n_succ=1)
+    first = [i for i in range(len(big)) if big[i].ic < 10]
+    decile = lambda s: round(float(s[4]) * 100) % 10  # noqa: E731  (new ICs 10-19 repeat the placements 0-9)
+    old = split_ics(big, first, seed=0, placement=decile)
+    grown = split_ics(big, seed=3, placement=decile, keep=old)
+    assert all(grown.of(t, ic) == side for (t, ic), side in old.assignment.items())
+    new = {ic: grown.of("bar-a", ic) for ic in range(10, 20)}
+    assert {ic for ic, side in new.items() if side == "ood"} == {18, 19}  # at or past the kept OOD ICs 8, 9
+    assert sorted(new.values()).count("test") == 2 and sorted(new.values()).count("train") == 5
+    flat = split_ics(big, seed=3, placement=lambda s: 0.0, keep=old)  # no placement to extrapolate in
+    assert "ood" not in {flat.of("bar-a", ic) for ic in range(10, 20)}
+
+
+def test_a_critic_retrained_on_more_rollouts_is_scored_on_the_earlier_test_pairs(tmp_path):
+    small = bar_store(tmp_path / "small", tasks=("bar-a",), n_ics=10)
+    big = bar_store(tmp_path / "big", tasks=("bar-a",), n_ics=20)
+    cfg = PairConfig(tasks=("bar-a",), seed=1, ood_frac=0.0)  # bar ICs 10-19 would all lie past the OOD edge
+    before = build_critic_data(small, cfg)
+    after = build_critic_data(big, cfg, keep=before.split)
+    assert len(after.sets["train"]) > len(before.sets["train"])
+    again = build_critic_data(small, cfg, split=after.split)  # how `critic eval` reads the new critic's split
+    for name in ("test", "fine", "coarse"):
+        assert len(before.sets[name]) and np.array_equal(again.sets[name].canonical_keys(), before.sets[name].canonical_keys())
