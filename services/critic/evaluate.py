@@ -240,16 +240,32 @@ def plot_intervals(results: Mapping[str, Mapping[str, Any]], path: str | Path, f
     return out
 
 
-def critic_data(store: Any, critic: Any, checkpoint: str | Path) -> CriticData:
-    """The pair sets a trained critic is judged on: its own pair config and, when its checkpoint folder
-    has one, its IC split (so its test ICs are the ones it never trained on)."""
+def read_split(path: str | Path) -> Any:
+    """The IC split of a critic folder (its ``split.json``) or of a ``split.json`` file; None if it has none."""
     from services.critic.compact_train import SPLIT_FILE
-    from services.critic.splits import ICSplit, PairConfig, build_critic_data
+    from services.critic.splits import ICSplit
+
+    path = Path(path)
+    path = path / SPLIT_FILE if path.is_dir() else path
+    return ICSplit.from_json(path.read_text()) if path.is_file() else None
+
+
+def critic_data(store: Any, critic: Any, checkpoint: str | Path, split: Any = None) -> CriticData:
+    """The pair sets a trained critic is judged on: its own pair config and its IC split (``split``, else
+    the one in its checkpoint folder, so its test ICs are the ones it never trained on)."""
+    from services.critic.splits import PairConfig, build_critic_data
 
     pcfg = PairConfig.from_dict(critic.extra.get("pair_config", {"tasks": list(critic.tasks)}))
-    split_file = Path(checkpoint) / SPLIT_FILE
-    split = ICSplit.from_json(split_file.read_text()) if split_file.exists() else None
-    return build_critic_data(store, pcfg, split)
+    return build_critic_data(store, pcfg, split if split is not None else read_split(checkpoint))
+
+
+def trained_on_held_out(data: CriticData, critic_split: Any) -> list[tuple[str, int]]:
+    """ICs a critic trained or early-stopped on that the evaluation holds out: test / OOD ICs of its
+    split, or any IC of a task it scores as unseen."""
+    if critic_split is None:
+        return []
+    return sorted(k for k, side in critic_split.assignment.items() if side in ("train", "val")
+                  and (data.split.of(*k) in ("test", "ood") or k[0] not in data.train_tasks))
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
@@ -258,6 +274,10 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                     help="compact critic checkpoint; repeatable (e.g. full=DIR success_only=DIR). Every critic is "
                          "scored on the pair sets of the FIRST one's pair config and split (read from its folder)")
     ap.add_argument("--out", required=True)
+    ap.add_argument("--split", default=None, metavar="CRITIC",
+                    help="score on this IC split (a critic folder or split.json) instead of the first critic's, "
+                         "e.g. a critic trained on a grown store (--split-from) to score older critics on its "
+                         "larger test set; refused if any critic trained on an IC it holds out")
     ap.add_argument("--max-pairs", type=int, default=None)
     ap.add_argument("--summary", default=None,
                     help="also write {NAME: {overall, ss, sf, fine, coarse, ood, unseen_tasks}, per_task, command} "
@@ -281,7 +301,19 @@ def run(args: argparse.Namespace, settings: Any = None) -> int:
     store = EpisodeStore(args.episodes)
     critics = {name: load(path) for name, path in named.items()}
     first_name, first = next(iter(critics.items()))
-    data = critic_data(store, first, named[first_name])
+    split = None
+    if args.split:
+        split = read_split(args.split)
+        if split is None:
+            print(f"critic eval: --split {args.split}: no split.json there", file=sys.stderr)
+            return 2
+    data = critic_data(store, first, named[first_name], split)
+    for name, path in named.items():
+        leaked = trained_on_held_out(data, read_split(path))
+        if leaked:
+            print(f"critic eval: --critic {name} trained on {len(leaked)} IC(s) this evaluation holds out, "
+                  f"e.g. {leaked[0]}: its held-out accuracy would not be held out", file=sys.stderr)
+            return 2
     train_eps = sorted(set(data.sets["train"].ep_a.tolist()) | set(data.sets["train"].ep_b.tolist()))
     rows: dict[str, Any] = {**critics,
                             "pixel-from-start (zero-shot)": PixelProgressBaseline.fit(store, train_eps),

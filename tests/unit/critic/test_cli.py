@@ -89,3 +89,28 @@ def test_train_keeps_an_earlier_critics_split(store_dir, tmp_path, capsys):
     capsys.readouterr()
     assert main(["critic", "train", *common, "--out", str(tmp_path / "c"), "--split-from", str(tmp_path)]) == 2
     assert "--split-from" in capsys.readouterr().err
+
+
+def test_eval_scores_older_critics_on_a_grown_stores_split_and_refuses_leaks(tmp_path, capsys):
+    small = bar_store(tmp_path / "small", tasks=("bar-a",), n_ics=10).path
+    big = bar_store(tmp_path / "big", tasks=("bar-a",), n_ics=20).path
+    common = ["--tasks", "bar-a", "--resolution", "32", "--max-steps", "2"]
+    old, new, other = tmp_path / "old", tmp_path / "new", tmp_path / "other"
+    assert main(["critic", "train", "--episodes", str(small), *common, "--out", str(old)]) == 0
+    assert main(["critic", "train", "--episodes", str(big), *common, "--out", str(new), "--split-from", str(old)]) == 0
+    out = tmp_path / "eval"
+    assert main(["critic", "eval", "--episodes", str(big), "--critic", f"old={old}", "--critic", f"new={new}",
+                 "--split", str(new), "--out", str(out), "--summary", str(tmp_path / "s.json")]) == 0
+    grown = json.loads((tmp_path / "s.json").read_text())["eval_sets"]["ood"]  # bar ICs 10-19 lie past the edge
+    assert main(["critic", "eval", "--episodes", str(big), "--critic", f"old={old}", "--out", str(out),
+                 "--summary", str(tmp_path / "s.json")]) == 0
+    assert grown > json.loads((tmp_path / "s.json").read_text())["eval_sets"]["ood"]  # old split: old ICs only
+    # A critic split anew (another seed) trained on ICs the first one holds out: refused, not scored.
+    assert main(["critic", "train", "--episodes", str(small), *common, "--out", str(other), "--seed", "4"]) == 0
+    capsys.readouterr()
+    assert main(["critic", "eval", "--episodes", str(small), "--critic", f"old={old}", "--critic",
+                 f"other={other}", "--out", str(out)]) == 2
+    assert "--critic other trained on" in capsys.readouterr().err
+    assert main(["critic", "eval", "--episodes", str(small), "--critic", f"old={old}", "--split",
+                 str(tmp_path), "--out", str(out)]) == 2
+    assert "--split" in capsys.readouterr().err
