@@ -25,10 +25,10 @@ OUT = REPO / "bench" / "results" / "critic_sf_difficulty.json"
 
 def main(argv: list[str] | None = None) -> int:
     from services.critic.compact import CompactCritic
-    from services.critic.compact_train import SPLIT_FILE
     from services.critic.evaluate import critic_data, predict
     from services.critic.pairs import SF
     from services.critic.pairset import PairSet
+    from services.critic.splits import SPLIT_FILE
     from services.sim.dataset import EpisodeStore
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])

@@ -30,9 +30,9 @@ from tqdm.auto import tqdm
 
 from services.critic.compact import CompactConfig, CompactCritic, CompactNet, frame_views
 from services.critic.pairset import FrameCache, PairSet
+from services.critic.splits import SPLIT_FILE, read_split
 
 LOG_FILE = "train_log.jsonl"
-SPLIT_FILE = "split.json"
 
 
 @dataclass(frozen=True)
@@ -278,7 +278,7 @@ def store_camera(store: Any) -> tuple[str, int]:
 
 def run(args: argparse.Namespace, settings: Any = None) -> int:
     from services.critic.pairs import format_counts
-    from services.critic.splits import ICSplit, PairConfig, build_critic_data
+    from services.critic.splits import PairConfig, build_critic_data
     from services.sim.dataset import EpisodeStore
 
     store = EpisodeStore(args.episodes)
@@ -287,12 +287,13 @@ def run(args: argparse.Namespace, settings: Any = None) -> int:
         return 2
     keep = None
     if args.split_from:
-        path = Path(args.split_from)
-        path = path / SPLIT_FILE if path.is_dir() else path
         try:
-            keep = ICSplit.from_json(path.read_text())
-        except (OSError, ValueError, TypeError) as exc:
-            print(f"critic train: --split-from {args.split_from}: no readable IC split ({exc})", file=sys.stderr)
+            keep = read_split(args.split_from)
+        except ValueError as exc:
+            print(f"critic train: --split-from: {exc}", file=sys.stderr)
+            return 2
+        if keep is None:
+            print(f"critic train: --split-from {args.split_from}: no split.json there", file=sys.stderr)
             return 2
     torch.set_num_threads(1)
     pcfg = PairConfig(tasks=tuple(args.tasks) if args.tasks else None, seed=args.seed, use_branch=args.branch,

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from services.critic.compact import CompactCritic
-from services.critic.compact_train import SPLIT_FILE
+from services.critic.splits import SPLIT_FILE
 
 FORMAT = "robocritic.critic_ensemble"
 ENSEMBLE_FILE = "ensemble.json"

@@ -240,20 +240,10 @@ def plot_intervals(results: Mapping[str, Mapping[str, Any]], path: str | Path, f
     return out
 
 
-def read_split(path: str | Path) -> Any:
-    """The IC split of a critic folder (its ``split.json``) or of a ``split.json`` file; None if it has none."""
-    from services.critic.compact_train import SPLIT_FILE
-    from services.critic.splits import ICSplit
-
-    path = Path(path)
-    path = path / SPLIT_FILE if path.is_dir() else path
-    return ICSplit.from_json(path.read_text()) if path.is_file() else None
-
-
 def critic_data(store: Any, critic: Any, checkpoint: str | Path, split: Any = None) -> CriticData:
     """The pair sets a trained critic is judged on: its own pair config and its IC split (``split``, else
     the one in its checkpoint folder, so its test ICs are the ones it never trained on)."""
-    from services.critic.splits import PairConfig, build_critic_data
+    from services.critic.splits import PairConfig, build_critic_data, read_split
 
     pcfg = PairConfig.from_dict(critic.extra.get("pair_config", {"tasks": list(critic.tasks)}))
     return build_critic_data(store, pcfg, split if split is not None else read_split(checkpoint))
@@ -291,6 +281,7 @@ def run(args: argparse.Namespace, settings: Any = None) -> int:
     from services.critic.compact import CompactCritic
     from services.critic.ensemble import load
     from services.critic.named import parse_named
+    from services.critic.splits import read_split
     from services.sim.dataset import EpisodeStore
 
     try:
@@ -301,15 +292,18 @@ def run(args: argparse.Namespace, settings: Any = None) -> int:
     store = EpisodeStore(args.episodes)
     critics = {name: load(path) for name, path in named.items()}
     first_name, first = next(iter(critics.items()))
-    split = None
-    if args.split:
-        split = read_split(args.split)
-        if split is None:
-            print(f"critic eval: --split {args.split}: no split.json there", file=sys.stderr)
-            return 2
+    try:
+        split = read_split(args.split) if args.split else None
+        own = {name: read_split(path) for name, path in named.items()}
+    except ValueError as exc:
+        print(f"critic eval: {exc}", file=sys.stderr)
+        return 2
+    if args.split and split is None:
+        print(f"critic eval: --split {args.split}: no split.json there", file=sys.stderr)
+        return 2
     data = critic_data(store, first, named[first_name], split)
-    for name, path in named.items():
-        leaked = trained_on_held_out(data, read_split(path))
+    for name in named:
+        leaked = trained_on_held_out(data, own[name])
         if leaked:
             print(f"critic eval: --critic {name} trained on {len(leaked)} IC(s) this evaluation holds out, "
                   f"e.g. {leaked[0]}: its held-out accuracy would not be held out", file=sys.stderr)

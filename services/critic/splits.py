@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -71,6 +72,22 @@ class ICSplit:
         return cls({(str(t), int(ic)): str(s) for t, ic, s in json.loads(text)})
 
 
+SPLIT_FILE = "split.json"  # beside a trained critic: the IC split it was trained on
+
+
+def read_split(path: str | Path) -> ICSplit | None:
+    """The IC split of a critic folder (its ``split.json``) or of a split file; None if there is none.
+    ``ValueError`` if the file is not a split."""
+    path = Path(path)
+    path = path / SPLIT_FILE if path.is_dir() else path
+    if not path.is_file():
+        return None
+    try:
+        return ICSplit.from_json(path.read_text())
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"{path}: not an IC split ({exc})") from exc
+
+
 def split_ics(store: Sequence[Any], episodes: Iterable[int] | None = None, *, val_frac: float = 0.1,
               test_frac: float = 0.2, ood_frac: float = 0.2,
               placement: Callable[[np.ndarray], float] = object_x, seed: int = 0,
@@ -83,7 +100,8 @@ def split_ics(store: Sequence[Any], episodes: Iterable[int] | None = None, *, va
     Growing a store this way never moves a held-out IC into training, so a critic retrained on more
     rollouts is still scored on starts it has never seen, and on the very pairs the earlier critic was
     scored on. OOD keeps its meaning: a new IC whose object lies at or past the nearest kept OOD IC of
-    its task (and past every kept ID IC) is OOD; the other new ICs are shuffled into test / val / train by the fractions above."""
+    its task (and past every kept ID IC) is OOD; the other new ICs are shuffled into test / val / train
+    by the fractions above."""
     eps = select_episodes(store, episodes)
     first: dict[tuple[str, int], int] = {}
     for i in eps:

@@ -25,7 +25,7 @@ from services.critic.pairs import (
     success_success_pairs,
 )
 from services.critic.pairset import PairSet
-from services.critic.splits import ICSplit, PairConfig, build_critic_data, split_ics
+from services.critic.splits import ICSplit, PairConfig, build_critic_data, read_split, split_ics
 
 from .synthetic import bar_store, make_episode, write_store
 
@@ -269,3 +269,13 @@ def test_a_critic_retrained_on_more_rollouts_is_scored_on_the_earlier_test_pairs
     again = build_critic_data(small, cfg, split=after.split)  # how `critic eval` reads the new critic's split
     for name in ("test", "fine", "coarse"):
         assert len(before.sets[name]) and np.array_equal(again.sets[name].canonical_keys(), before.sets[name].canonical_keys())
+
+
+def test_read_split_from_a_folder_or_a_file(bars, tmp_path):
+    split = split_ics(bars, seed=0)
+    (tmp_path / "split.json").write_text(split.to_json())
+    assert read_split(tmp_path) == split == read_split(tmp_path / "split.json")
+    assert read_split(tmp_path / "nowhere") is None
+    (tmp_path / "bad.json").write_text('{"not": "a split"}')
+    with pytest.raises(ValueError, match="not an IC split"):
+        read_split(tmp_path / "bad.json")
