@@ -28,7 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     from services.critic.evaluate import critic_data, predict
     from services.critic.pairs import SF
     from services.critic.pairset import PairSet
-    from services.critic.splits import SPLIT_FILE
+    from services.critic.splits import SPLIT_FILE, read_split
     from services.sim.dataset import EpisodeStore
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -40,9 +40,9 @@ def main(argv: list[str] | None = None) -> int:
 
     store = EpisodeStore(args.episodes)
     critic = CompactCritic.load(args.critic)
-    split_file = Path(args.critic) / SPLIT_FILE
-    if not split_file.is_file():
-        print(f"critic_sf_difficulty: {split_file} missing (--critic must be a `critic train` output)", file=sys.stderr)
+    if read_split(args.critic) is None:
+        print(f"critic_sf_difficulty: {Path(args.critic) / SPLIT_FILE} missing (--critic must be a `critic train` "
+              "output)", file=sys.stderr)
         return 2
     data = critic_data(store, critic, args.critic)
     sf = data.sets["test"].of_kind(SF)

@@ -301,7 +301,7 @@ def run(args: argparse.Namespace, settings: Any = None) -> int:
     if args.split and split is None:
         print(f"critic eval: --split {args.split}: no split.json there", file=sys.stderr)
         return 2
-    data = critic_data(store, first, named[first_name], split)
+    data = critic_data(store, first, named[first_name], split if split is not None else own[first_name])
     for name in named:
         leaked = trained_on_held_out(data, own[name])
         if leaked:

@@ -114,8 +114,12 @@ def split_ics(store: Sequence[Any], episodes: Iterable[int] | None = None, *, va
     rng = np.random.default_rng(seed)
     out: dict[tuple[str, int], str] = dict(kept)
 
-    def where(task: str, ic: int) -> float:
-        return placement(np.asarray(store.read_array(first[(task, ic)], "states")[0]))
+    placed: dict[tuple[str, int], float] = {}
+
+    def where(task: str, ic: int) -> float:  # one states read per IC, however often it is compared
+        if (task, ic) not in placed:
+            placed[(task, ic)] = placement(np.asarray(store.read_array(first[(task, ic)], "states")[0]))
+        return placed[(task, ic)]
 
     for task in sorted(by_task):
         ics = sorted(by_task[task])
