@@ -213,18 +213,23 @@ def to_input(frames: np.ndarray | torch.Tensor, resolution: int, views: Sequence
     """uint8 ``[B, h, w, 3]`` of n = ``frame_views`` views side by side -> normalised float
     ``[B, 3, R, R * n]``; ``views`` keeps only those tiles, in that order (then n = len(views))."""
     x = torch.as_tensor(np.asarray(frames) if not isinstance(frames, torch.Tensor) else frames)
-    n = frame_views(x)
-    tile = x.shape[2] // n
+    return tiles_input(x.permute(0, 3, 1, 2).float().div_(255.0), resolution, views)
+
+
+def tiles_input(x: torch.Tensor, resolution: int, views: Sequence[int] = ()) -> torch.Tensor:
+    """``to_input`` for float ``[B, 3, h, w]`` frames in [0, 1] (differentiable: what a model that
+    predicts frames trains through)."""
+    n = max(1, x.shape[3] // x.shape[2])
+    tile = x.shape[3] // n
     if views:
         if not all(0 <= v < n for v in views):
             raise ValueError(
                 f"views {tuple(views)} out of range for frames of {n} view(s) ({tuple(x.shape)})"
             )
-        x = torch.cat([x[:, :, v * tile : (v + 1) * tile] for v in views], dim=2)
+        x = torch.cat([x[..., v * tile : (v + 1) * tile] for v in views], dim=3)
         n = len(views)
-    elif x.shape[2] != n * tile:
-        x = x[:, :, : n * tile]  # columns past the last whole view
-    x = x.permute(0, 3, 1, 2).float().div_(255.0)
+    elif x.shape[3] != n * tile:
+        x = x[..., : n * tile]  # columns past the last whole view
     if n == 1:
         if x.shape[-2:] != (resolution, resolution):
             x = F.interpolate(
@@ -243,4 +248,4 @@ def to_input(frames: np.ndarray | torch.Tensor, resolution: int, views: Sequence
             .permute(0, 2, 3, 1, 4)
             .reshape(b, c, resolution, n * resolution)
         )
-    return x.sub_(_MEAN).div_(_STD)
+    return (x - _MEAN) / _STD

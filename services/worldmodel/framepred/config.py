@@ -38,6 +38,10 @@ class FramePredConfig:
     grad_weight: float = 1.0
     change_weight: float = 4.0
     state_weight: float = 0.5
+    # Critic distillation (critic_loss.py): weight of the pair term (the critic's answers on predicted
+    # frames vs on real ones) and of its encoder-feature term; 0 trains on pixels and states alone.
+    critic_weight: float = 0.0
+    critic_feature_weight: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict)  # training provenance (not read by the model)
 
     def __post_init__(self) -> None:

@@ -37,6 +37,20 @@ def add_arguments(g: argparse._ArgumentGroup) -> None:
     g.add_argument("--cond-dim", type=int, default=256)
     g.add_argument("--change-weight", type=float, default=4.0, help="extra L1 weight where the frame changes")
     g.add_argument("--grad-weight", type=float, default=1.0, help="weight of the image-gradient L1")
+    g.add_argument(
+        "--critic",
+        default=None,
+        help="a compact critic (or ensemble) to distil through (critic_loss.py; default: none)",
+    )
+    g.add_argument("--critic-weight", type=float, default=1.0, help="with --critic: the pair term's weight")
+    g.add_argument(
+        "--critic-feature-weight", type=float, default=0.0, help="with --critic: the encoder-feature term's"
+    )
+    g.add_argument(
+        "--init",
+        default=None,
+        help="a trained frame predictor to start from (its architecture, tasks and normalisers are kept)",
+    )
     g.add_argument("--lr", type=float, default=1e-3)
     g.add_argument(
         "--max-minutes", type=float, default=0.0, help="stop (and end the schedule) after this long"
@@ -58,7 +72,9 @@ def run(args: argparse.Namespace, settings: Any) -> int:
 
     from services.critic.training.splits import SPLIT_FILE
     from services.episodes.store import EpisodeStore
+    from services.worldmodel.framepred.checkpoint import load_model
     from services.worldmodel.framepred.config import FramePredConfig
+    from services.worldmodel.framepred.critic_loss import CriticTeacher
     from services.worldmodel.framepred.data import branch_episodes, load_samples
     from services.worldmodel.framepred.model import FramePredNet
     from services.worldmodel.framepred.training import STATE_DIR, Trainer, TrainOptions, fit_normalisers
@@ -83,23 +99,58 @@ def run(args: argparse.Namespace, settings: Any) -> int:
         )
         return 2
     split = _split(store, eps, args.split_from if args.split_from is not None else settings.critic.path)
-    cfg = FramePredConfig(
-        tasks=tasks,
-        camera=store[eps[0]].meta.get("camera", settings.worldmodel.camera),
-        out_size=int(store.read_array(eps[0], "frames").shape[1]),
-        resolution=args.resolution,
-        widths=tuple(int(w) for w in args.widths.split(",")),
-        cond_dim=args.cond_dim,
-        objective=args.objective,
-        flow_steps=args.flow_steps,
-        change_weight=args.change_weight,
-        grad_weight=args.grad_weight,
-        horizon=int(store.read_array(eps[0], "actions").shape[0]),
-        extra={
-            "data": str(args.data),
-            "command": "robocritic " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
-        },
+    init = None
+    if args.init:
+        try:
+            init = load_model(args.init)
+        except (FileNotFoundError, ValueError, RuntimeError) as exc:
+            print(f"robocritic worldmodel train: --init {args.init}: {exc}", file=sys.stderr)
+            return 2
+        missing = sorted(set(tasks) - set(init.cfg.tasks))
+        if missing:
+            print(
+                f"robocritic worldmodel train: --init {args.init} knows {list(init.cfg.tasks)}, not {missing}",
+                file=sys.stderr,
+            )
+            return 2
+        tasks = init.cfg.tasks
+    arch = (
+        init.cfg.to_dict()
+        if init is not None
+        else dict(
+            tasks=tasks,
+            camera=store[eps[0]].meta.get("camera", settings.worldmodel.camera),
+            out_size=int(store.read_array(eps[0], "frames").shape[1]),
+            resolution=args.resolution,
+            widths=tuple(int(w) for w in args.widths.split(",")),
+            cond_dim=args.cond_dim,
+            objective=args.objective,
+            flow_steps=args.flow_steps,
+            horizon=int(store.read_array(eps[0], "actions").shape[0]),
+        )
     )
+    cfg = FramePredConfig.from_dict(
+        {
+            **arch,
+            "change_weight": args.change_weight,
+            "grad_weight": args.grad_weight,
+            "critic_weight": args.critic_weight if args.critic else 0.0,
+            "critic_feature_weight": args.critic_feature_weight if args.critic else 0.0,
+            "extra": {
+                "data": str(args.data),
+                "init": args.init,
+                "critic": args.critic,
+                "command": "robocritic " + " ".join(shlex.quote(a) for a in sys.argv[1:]),
+            },
+        }
+    )
+    teacher = None
+    if args.critic:
+        try:
+            teacher = CriticTeacher(args.critic, cfg.tasks, cfg.views, cfg.out_size)
+        except (FileNotFoundError, ValueError) as exc:
+            print(f"robocritic worldmodel train: --critic {args.critic}: {exc}", file=sys.stderr)
+            return 2
     side = {i: split.of(store[i].task, store[i].ic) for i in eps}
     load = dict(tasks=tasks, resolution=cfg.resolution, horizon=cfg.horizon, state_steps=cfg.state_steps)
     train, _ = load_samples(store, [i for i in eps if side[i] == "train"], **load)
@@ -118,7 +169,10 @@ def run(args: argparse.Namespace, settings: Any) -> int:
     )
     torch.manual_seed(args.seed)
     net = FramePredNet(cfg)
-    fit_normalisers(net, train)
+    if init is not None:
+        net.load_state_dict(init.state_dict())  # normalisers included: the weights were fit to them
+    else:
+        fit_normalisers(net, train)
     opt = TrainOptions(
         steps=args.steps,
         max_minutes=args.max_minutes,
@@ -129,7 +183,7 @@ def run(args: argparse.Namespace, settings: Any) -> int:
         log_every=args.log_every,
         save_every=args.save_every,
     )
-    trainer = Trainer(net, train, val, out, opt)
+    trainer = Trainer(net, train, val, out, opt, teacher)
     out.mkdir(parents=True, exist_ok=True)
     if trainer.load_state():
         print(f"resuming {out / STATE_DIR} at step {trainer.step}", file=sys.stderr)
@@ -151,5 +205,6 @@ def run(args: argparse.Namespace, settings: Any) -> int:
         }
     )
     final.save(out)
-    print(f"saved {out} after {steps} steps (best val mse {trainer.best:.5f})", file=sys.stderr)
+    best = f"critic agreement {-trainer.best:.3f}" if teacher is not None else f"mse {trainer.best:.5f}"
+    print(f"saved {out} after {steps} steps (best val {best})", file=sys.stderr)
     return 0

@@ -24,6 +24,12 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from services.worldmodel.framepred.checkpoint import save_model
+from services.worldmodel.framepred.critic_loss import (
+    CriticTeacher,
+    distillation,
+    group_batch_indices,
+    group_pairs,
+)
 from services.worldmodel.framepred.data import BranchSamples
 from services.worldmodel.framepred.model import FramePredNet
 from services.worldmodel.framepred.sampling import predict, to_model
@@ -64,6 +70,7 @@ def _batch(data: BranchSamples, idx: np.ndarray) -> dict[str, torch.Tensor]:
         "state": torch.from_numpy(data.state0[idx]),
         "future": torch.from_numpy(data.future[idx]),
         "task": torch.from_numpy(data.task[idx]),
+        "group": torch.from_numpy(data.group[idx]),
     }
 
 
@@ -71,7 +78,12 @@ def _image_grad(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return x[..., :, 1:] - x[..., :, :-1], x[..., 1:, :] - x[..., :-1, :]
 
 
-def losses(net: FramePredNet, b: dict[str, torch.Tensor], gen: torch.Generator) -> dict[str, torch.Tensor]:
+def losses(
+    net: FramePredNet,
+    b: dict[str, torch.Tensor],
+    gen: torch.Generator,
+    teacher: CriticTeacher | None = None,
+) -> dict[str, torch.Tensor]:
     cfg = net.cfg
     x0, y = b["x0"], b["y"]
     code = net.code(b["chunk"], b["state"], b["task"])
@@ -90,16 +102,51 @@ def losses(net: FramePredNet, b: dict[str, torch.Tensor], gen: torch.Generator) 
     out["grad"] = cfg.grad_weight * 0.5 * ((pgx - ygx).abs().mean() + (pgy - ygy).abs().mean())
     target = (b["future"] - b["state"][:, None, :]) / net.delta_std
     out["state"] = cfg.state_weight * ((net.state_delta(code) - target) ** 2).mean()
+    if teacher is not None and (cfg.critic_weight > 0 or cfg.critic_feature_weight > 0):
+        pair, feat = distillation(teacher, pred, y, b["task"], b["group"], cfg.critic_feature_weight)
+        out["critic"] = cfg.critic_weight * pair
+        out["critic_feat"] = feat
     out["loss"] = sum(out.values())  # type: ignore[assignment]
     return out
 
 
 @torch.no_grad()
+def critic_agreement(
+    net: FramePredNet, data: BranchSamples, teacher: CriticTeacher, n: int, seed: int = 0
+) -> float:
+    """How often the critic (members' mean logit) orders a pair of predicted frames as it orders the two
+    real ones, over the pairs within groups of the first ``n`` samples' groups (whole groups)."""
+    net.eval()
+    groups = list(dict.fromkeys(data.group[: max(1, n)].tolist()))[: max(1, n // 5)]
+    agree = total = 0
+    gen = torch.Generator().manual_seed(seed)
+    for g in groups:
+        idx = np.flatnonzero(data.group == g)
+        if len(idx) < 2:
+            continue
+        b = _batch(data, idx)
+        pred, _ = predict(net, b["x0"], b["chunk"], b["state"], b["task"], generator=gen)
+        ia, ib = group_pairs(b["group"])
+        s, _ = teacher.pair_logits(pred, b["task"], ia, ib)
+        t, _ = teacher.pair_logits(b["y"], b["task"], ia, ib)
+        agree += int(((torch.stack(s).mean(0) > 0) == (torch.stack(t).mean(0) > 0)).sum())
+        total += len(ia)
+    net.train()
+    return agree / max(total, 1)
+
+
+@torch.no_grad()
 def validate(
-    net: FramePredNet, data: BranchSamples, n: int, seed: int = 0, batch: int = 64
+    net: FramePredNet,
+    data: BranchSamples,
+    n: int,
+    seed: int = 0,
+    batch: int = 64,
+    teacher: CriticTeacher | None = None,
 ) -> dict[str, float]:
     """Image MSE (frames in [0, 1], the model's resolution) of the prediction and of copying the current
-    frame, and the state MSE in normalised units, on the first ``n`` samples."""
+    frame, and the state MSE in normalised units, on the first ``n`` samples; with a critic, its
+    agreement on predicted vs real frames (``critic_agreement``)."""
     net.eval()
     idx = np.arange(min(n, len(data)))
     se = copy = st = 0.0
@@ -112,7 +159,10 @@ def validate(
         st += float((((states - b["future"]) / net.delta_std) ** 2).mean(dim=(1, 2)).sum())
     net.train()
     m = max(len(idx), 1)
-    return {"val_mse": se / m, "val_copy_mse": copy / m, "val_state_mse": st / m}
+    out = {"val_mse": se / m, "val_copy_mse": copy / m, "val_state_mse": st / m}
+    if teacher is not None:
+        out["val_critic_agree"] = critic_agreement(net, data, teacher, n, seed)
+    return out
 
 
 def _lr(opt: TrainOptions, step: int, elapsed_s: float) -> float:
@@ -133,9 +183,15 @@ def _batch_indices(n: int, batch: int, seed: int, step: int) -> np.ndarray:
 
 class Trainer:
     def __init__(
-        self, net: FramePredNet, train: BranchSamples, val: BranchSamples, out: str | Path, opt: TrainOptions
+        self,
+        net: FramePredNet,
+        train: BranchSamples,
+        val: BranchSamples,
+        out: str | Path,
+        opt: TrainOptions,
+        teacher: CriticTeacher | None = None,
     ) -> None:
-        self.net, self.train, self.val, self.opt = net, train, val, opt
+        self.net, self.train, self.val, self.opt, self.teacher = net, train, val, opt, teacher
         self.out = Path(out)
         self.out.mkdir(parents=True, exist_ok=True)
         self.ema = FramePredNet(net.cfg)
@@ -179,8 +235,14 @@ class Trainer:
             f.write(json.dumps(row) + "\n")
 
     def _evaluate_and_keep_best(self) -> dict[str, float]:
-        v = validate(self.ema, self.val, self.opt.eval_samples, seed=self.opt.seed) if len(self.val) else {}
-        score = v.get("val_mse", -self.step)  # no validation data: the latest weights are the best
+        v = (
+            validate(self.ema, self.val, self.opt.eval_samples, seed=self.opt.seed, teacher=self.teacher)
+            if len(self.val)
+            else {}
+        )
+        # Distilling, the best weights are those whose frames the critic reads as it reads the real ones;
+        # with no validation data, the latest.
+        score = -v["val_critic_agree"] if "val_critic_agree" in v else v.get("val_mse", -self.step)
         if score < self.best or not (self.out / "model.safetensors").is_file():
             self.best = min(self.best, score)
             save_model(self.ema, self.out)
@@ -215,9 +277,13 @@ class Trainer:
             lr = _lr(opt, self.step, self.elapsed_s)
             for g in self.optim.param_groups:
                 g["lr"] = lr
-            idx = _batch_indices(len(self.train), opt.batch_size, opt.seed, self.step)
+            idx = (
+                group_batch_indices(self.train.group, opt.batch_size, opt.seed, self.step)
+                if self.teacher is not None
+                else _batch_indices(len(self.train), opt.batch_size, opt.seed, self.step)
+            )
             gen = torch.Generator().manual_seed(opt.seed * 1_000_003 + self.step)
-            parts = losses(net, _batch(self.train, idx), gen)
+            parts = losses(net, _batch(self.train, idx), gen, self.teacher)
             self.optim.zero_grad(set_to_none=True)
             parts["loss"].backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)

@@ -4,8 +4,12 @@ the chunk's summed x action, and the observation vector moves by the summed acti
 
 from __future__ import annotations
 
-import numpy as np
+from pathlib import Path
 
+import numpy as np
+import torch
+
+from services.critic.models.compact import CompactCritic
 from services.worldmodel.framepred.config import FramePredConfig
 from services.worldmodel.framepred.data import BranchSamples
 
@@ -68,3 +72,25 @@ def samples(n: int, seed: int = 0, groups_of: int = 2) -> BranchSamples:
         episode=np.arange(n),
         ic=np.arange(n) // groups_of,
     )
+
+
+def tiny_critic(folder: Path) -> Path:
+    """A random two-view compact critic at ``SIZE`` px, saved; its task order differs from ``TASKS`` (the
+    frame predictor's), so a task map by name is exercised."""
+    critic = CompactCritic.create(
+        ("hammer-v3", "push-v3"),
+        seed=3,
+        resolution=SIZE,
+        widths=(8, 16),
+        strides=(2, 2),
+        head_width=8,
+        task_dim=4,
+        norm_groups=4,
+        pixel_diff=True,
+        pixel_diff_widths=(8,),
+        camera="corner+gripperPOV",
+        frame_views=2,
+    )
+    with torch.no_grad():  # a fresh critic answers ~0.5 to everything: make its answers differ
+        critic.net.mlp[-1].weight.mul_(20.0)
+    return critic.save(folder)
