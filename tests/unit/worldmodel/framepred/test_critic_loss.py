@@ -13,9 +13,9 @@ from services.worldmodel.framepred.critic_loss import (
 )
 from services.worldmodel.framepred.model import FramePredNet
 from services.worldmodel.framepred.sampling import to_model
-from services.worldmodel.framepred.training import LOG_FILE, Trainer, TrainOptions, fit_normalisers
+from services.worldmodel.framepred.training import LOG_FILE, Trainer, fit_normalisers
 
-from .tiny import SIZE, TASKS, samples, tiny_config, tiny_critic
+from .tiny import SIZE, TASKS, samples, tiny_config, tiny_critic, tiny_options
 
 
 @pytest.fixture
@@ -95,17 +95,7 @@ def test_training_with_a_critic_logs_its_terms_and_keeps_the_best_by_agreement(t
     train, val = samples(32, seed=0, groups_of=4), samples(16, seed=1, groups_of=4)
     net = FramePredNet(tiny_config(critic_weight=1.0, critic_feature_weight=0.1))
     fit_normalisers(net, train)
-    opt = TrainOptions(
-        steps=20,
-        batch_size=8,
-        lr=3e-3,
-        warmup=5,
-        ema=0.9,
-        eval_every=10,
-        log_every=10,
-        save_every=40,
-        eval_samples=16,
-    )
+    opt = tiny_options(steps=20, batch_size=8, eval_every=10, save_every=40)
     teacher = CriticTeacher(critic_path, TASKS, views=2, out_size=SIZE)
     trainer = Trainer(net, train, val, tmp_path, opt, teacher)
     trainer.run(progress=False)

@@ -6,9 +6,9 @@ import torch
 
 from services.worldmodel.framepred.checkpoint import load_model
 from services.worldmodel.framepred.model import FramePredNet
-from services.worldmodel.framepred.training import LOG_FILE, Trainer, TrainOptions, fit_normalisers, validate
+from services.worldmodel.framepred.training import LOG_FILE, Trainer, fit_normalisers, validate
 
-from .tiny import samples, tiny_config
+from .tiny import samples, tiny_config, tiny_options
 
 
 def _trainer(out, steps=60, objective="regression", **kw):
@@ -16,18 +16,7 @@ def _trainer(out, steps=60, objective="regression", **kw):
     train, val = samples(64, seed=0), samples(16, seed=1)
     net = FramePredNet(tiny_config(objective=objective, flow_steps=2))
     fit_normalisers(net, train)
-    opt = TrainOptions(
-        steps=steps,
-        batch_size=16,
-        lr=3e-3,
-        warmup=5,
-        ema=0.9,
-        eval_every=20,
-        log_every=10,
-        save_every=10,
-        eval_samples=16,
-        **kw,
-    )
+    opt = tiny_options(steps=steps, **kw)
     return Trainer(net, train, val, out, opt), val
 
 

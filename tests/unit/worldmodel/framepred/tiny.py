@@ -12,6 +12,7 @@ import torch
 from services.critic.models.compact import CompactCritic
 from services.worldmodel.framepred.config import FramePredConfig
 from services.worldmodel.framepred.data import BranchSamples
+from services.worldmodel.framepred.training import TrainOptions
 
 TASKS = ("push-v3", "hammer-v3")
 SIZE = 16
@@ -32,6 +33,13 @@ def tiny_config(**kw) -> FramePredConfig:
         attention_heads=2,
     )
     return FramePredConfig(**{**base, **kw})
+
+
+def tiny_options(**kw) -> TrainOptions:
+    base = dict(
+        batch_size=16, lr=3e-3, warmup=5, ema=0.9, eval_every=20, log_every=10, save_every=10, eval_samples=16
+    )
+    return TrainOptions(**{**base, **kw})
 
 
 def render(start: np.ndarray, right: bool) -> np.ndarray:
