@@ -29,6 +29,7 @@ from typing import Any
 from services.critic.named import is_critic_folder, parse_named
 from services.experiments.option_report import parse_arm_set
 from services.sim.tasks import DEFAULT_TASKS, EVAL_ICS
+from services.worldmodel.factory import steering_defaults
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -134,6 +135,20 @@ def _arms(args: argparse.Namespace, settings: Any) -> dict[str, Arm]:
         if not is_critic_folder(arm.critic):
             raise ValueError(f"arm {name!r}: no critic at {arm.critic}")
     return arms
+
+
+def with_model_defaults(
+    arms: dict[str, Arm], arm_options: dict[str, dict[str, Any]], given: Any
+) -> dict[str, dict[str, Any]]:
+    """Each arm's options with its world model's own steering defaults (``steering_defaults``) beneath
+    its ``--arm-set`` ones; steering options in ``given`` (set explicitly) keep the settings' value."""
+    return {
+        name: {
+            **steering_defaults(arm.worldmodel, arm.worldmodel_path, given),
+            **arm_options.get(name, {}),
+        }
+        for name, arm in arms.items()
+    }
 
 
 def diagnostics(results: list[Any], k: int) -> dict[str, Any]:
@@ -356,7 +371,9 @@ def run(args: argparse.Namespace, settings: Any) -> int:
         return 2
     try:
         arms = _arms(args, settings)
-        arm_options = parse_arm_set(args.arm_set, list(arms))
+        arm_options = with_model_defaults(
+            arms, parse_arm_set(args.arm_set, list(arms)), settings.steering.model_fields_set
+        )
     except ValueError as exc:
         print(f"{err}: {exc}", file=sys.stderr)
         return 2

@@ -12,7 +12,7 @@ theirs (the load test its ``"latency"`` model, ``services/loadtest/latency.py``)
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from typing import Any
 
 from services.common.capabilities import WorldModel
@@ -58,3 +58,19 @@ def available_backends() -> list[str]:
 def make_worldmodel(settings: WorldModelSettings, **kw: Any) -> WorldModel:
     """``make_worldmodel(settings.worldmodel)``; ``kw`` goes to the backend's loader."""
     return _REGISTRY.load(settings.backend)(settings, **kw)
+
+
+def steering_defaults(backend: str, path: str = "", given: Collection[str] = ()) -> dict[str, Any]:
+    """The steering options a world model's folder says it steers best with (``framepred``'s
+    ``steer_samples``), less those in ``given`` (set explicitly: config, environment, ``--set``), for the
+    commands that pick the world model of a run; {} when it says none."""
+    if backend != "framepred":
+        return {}
+    from services.worldmodel.framepred.backend import DEFAULT_PATH
+    from services.worldmodel.framepred.config import FramePredConfig, is_framepred_folder
+
+    folder = path or DEFAULT_PATH
+    if not is_framepred_folder(folder):
+        return {}
+    n = FramePredConfig.load(folder).steer_samples
+    return {"num_samples": n} if n > 0 and "num_samples" not in given else {}

@@ -42,6 +42,11 @@ class FramePredConfig:
     # frames vs on real ones) and of its encoder-feature term; 0 trains on pixels and states alone.
     critic_weight: float = 0.0
     critic_feature_weight: float = 0.0
+    # The number of policy samples N this model is measured to steer best among (0: the settings'): a
+    # model whose candidates' predictions differ less than their outcomes picks among FPS's extreme
+    # candidates of a large N almost at random. The commands that choose a world model for a run (demo,
+    # eval steering) apply it unless steering.num_samples is given (docs/framepred.md).
+    steer_samples: int = 0
     extra: dict[str, Any] = field(default_factory=dict)  # training provenance (not read by the model)
 
     def __post_init__(self) -> None:
@@ -56,6 +61,8 @@ class FramePredConfig:
             raise ValueError(f"horizon must be a multiple of 4, got {self.horizon}")
         if any(not 0 < s <= self.horizon for s in self.state_steps):
             raise ValueError(f"state_steps {self.state_steps} must lie in 1..horizon ({self.horizon})")
+        if self.steer_samples < 0:
+            raise ValueError(f"steer_samples must be >= 0, got {self.steer_samples}")
         if any(w % self.norm_groups for w in self.widths):
             raise ValueError(f"widths {self.widths} must be multiples of norm_groups {self.norm_groups}")
 

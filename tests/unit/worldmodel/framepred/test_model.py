@@ -56,3 +56,15 @@ def test_views_resize_on_their_own():
     assert big.shape == (1, 8, 16, 3) and big[..., :8, :].max() == 0 and big[..., 8:, :].min() == 255
     with pytest.raises(ValueError):
         downsample(frames, 3)
+
+
+def test_steer_samples_is_a_checked_default_of_the_folder(tmp_path):
+    from services.worldmodel.factory import steering_defaults
+
+    with pytest.raises(ValueError, match="steer_samples"):
+        tiny_config(steer_samples=-1)
+    tiny_config(steer_samples=20).save(tmp_path)
+    assert steering_defaults("framepred", str(tmp_path)) == {"num_samples": 20}
+    assert steering_defaults("framepred", str(tmp_path), given={"num_samples"}) == {}
+    assert steering_defaults("sim", str(tmp_path)) == {}
+    assert steering_defaults("framepred", str(tmp_path / "missing")) == {}
