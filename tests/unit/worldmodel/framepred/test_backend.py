@@ -92,3 +92,24 @@ def test_predicts_the_observation_after_execute_steps_from_its_state_head(folder
     assert pred.images["corner+gripperPOV"].shape == (32, 64, 3)  # the frame it reads, predicted too
     with pytest.raises(ValueError, match="state head predicts steps"):
         wm.predict_observation(obs, chunk, 5)
+
+
+def test_the_committed_model_loads_by_default_predicts_and_declares_its_steering():
+    from services.worldmodel.factory import steering_defaults
+
+    wm = make_worldmodel(WorldModelSettings(backend="framepred", camera="corner+gripperPOV"))
+    cfg = wm.cfg
+    frame = np.random.default_rng(0).integers(0, 255, (128, 256, 3)).astype(np.uint8)
+    obs = Observation(
+        task=cfg.tasks[0],
+        state=np.zeros((2, cfg.state_dim), np.float32),
+        images={cfg.camera: frame},
+        session_id="s",
+        seq=0,
+    )
+    chunks = np.random.default_rng(1).uniform(-1, 1, (3, cfg.horizon, cfg.action_dim)).astype(np.float32)
+    frames = wm.predict(obs, chunks)
+    assert frames.shape == (3, *wm.frame_shape) and frames.dtype == np.uint8
+    assert np.abs(frames[0].astype(int) - frames[1].astype(int)).max() > 0  # actions matter
+    n = steering_defaults("framepred", "")["num_samples"]
+    assert cfg.steer_samples == n and 5 <= n <= 100
