@@ -136,6 +136,7 @@ def run(args: argparse.Namespace, settings: Any) -> int:
             "grad_weight": args.grad_weight,
             "critic_weight": args.critic_weight if args.critic else 0.0,
             "critic_feature_weight": args.critic_feature_weight if args.critic else 0.0,
+            "steer_samples": 0,  # measured per model in the loop (docs/framepred.md), never inherited
             "extra": {
                 "data": str(args.data),
                 "init": args.init,

@@ -61,9 +61,12 @@ def test_train_distil_fine_tune_and_evaluate(tmp_path, capsys):
     distil = load_model(tmp_path / "distil")
     assert distil.cfg.critic_weight == 1.0 and distil.cfg.extra["critic"] == str(critic)
 
+    marked = json.loads((tmp_path / "distil" / "config.json").read_text())
+    (tmp_path / "distil" / "config.json").write_text(json.dumps({**marked, "steer_samples": 7}))
     assert _train(data, tmp_path / "tuned", "--init", str(tmp_path / "distil"), "--lr", "1e-4") == 0
     tuned = load_model(tmp_path / "tuned")
     assert tuned.cfg.critic_weight == 0.0 and tuned.cfg.extra["init"] == str(tmp_path / "distil")
+    assert tuned.cfg.steer_samples == 0  # a new model's N is measured, not inherited
     # The normalisers come with the initial weights (not refitted to this data).
     assert tuned.state_mean.equal(distil.state_mean)
 
