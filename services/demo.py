@@ -214,7 +214,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
     from services.worldmodel.factory import steering_defaults
 
     if args.worldmodel:
-        from services.experiments.steering_eval import parse_worldmodel
+        from services.experiments.arms import parse_worldmodel
 
         backend, path = parse_worldmodel(args.worldmodel)
         wm = settings.worldmodel.model_copy(update={"backend": backend, "path": path})

@@ -22,14 +22,13 @@ import json
 import shlex
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from services.critic.named import is_critic_folder, parse_named
+from services.experiments.arms import Arm, parse_arm, parse_worldmodel, with_model_defaults
 from services.experiments.option_report import parse_arm_set
 from services.sim.tasks import DEFAULT_TASKS, EVAL_ICS
-from services.worldmodel.factory import steering_defaults
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -88,36 +87,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--name", default="steering_eval", help="report file name (NAME.json, NAME.png)")
 
 
-@dataclass(frozen=True)
-class Arm:
-    """One steered arm: a critic and the world model it steers with. A learned world model's robots send
-    pixels only; the simulator's must send its snapshot."""
-
-    critic: str
-    worldmodel: str = "sim"
-    worldmodel_path: str = ""
-
-    @property
-    def robot(self) -> str:
-        return "full" if self.worldmodel == "sim" else "pixels"
-
-
-def parse_worldmodel(spec: str) -> tuple[str, str]:
-    backend, _, path = spec.partition(":")
-    if not backend:
-        raise ValueError(f"bad world model {spec!r}: expected BACKEND or BACKEND:PATH")
-    return backend, path
-
-
-def parse_arm(item: str) -> tuple[str, Arm]:
-    name, sep, rest = item.partition("=")
-    critic, at, wm = rest.partition("@")
-    if not sep or not name or not critic or not at:
-        raise ValueError(f"bad --arm {item!r}: expected NAME=CRITIC@BACKEND[:PATH]")
-    backend, path = parse_worldmodel(wm)
-    return name, Arm(critic, backend, path)
-
-
 def _arms(args: argparse.Namespace, settings: Any) -> dict[str, Arm]:
     backend, path = parse_worldmodel(args.worldmodel)
     arms = dict(parse_arm(a) for a in args.arm)
@@ -135,20 +104,6 @@ def _arms(args: argparse.Namespace, settings: Any) -> dict[str, Arm]:
         if not is_critic_folder(arm.critic):
             raise ValueError(f"arm {name!r}: no critic at {arm.critic}")
     return arms
-
-
-def with_model_defaults(
-    arms: dict[str, Arm], arm_options: dict[str, dict[str, Any]], given: Any
-) -> dict[str, dict[str, Any]]:
-    """Each arm's options with its world model's own steering defaults (``steering_defaults``) beneath
-    its ``--arm-set`` ones; steering options in ``given`` (set explicitly) keep the settings' value."""
-    return {
-        name: {
-            **steering_defaults(arm.worldmodel, arm.worldmodel_path, given),
-            **arm_options.get(name, {}),
-        }
-        for name, arm in arms.items()
-    }
 
 
 def diagnostics(results: list[Any], k: int) -> dict[str, Any]:
