@@ -74,6 +74,32 @@ async def _sleep(model_s: float, scale: float) -> None:
     await asyncio.sleep(model_s * scale)
 
 
+class _SerialGpu:
+    """The one GPU a latency policy or critic runs its batches on, one at a time, and the batch sizes
+    it ran (in ``stats`` and, with ``stats_file``, in its histogram file)."""
+
+    def __init__(self, cost: CostModel, model: str) -> None:
+        self.cost, self.model = cost, model
+        self._serial = Serial()
+        self.batches = self.requests = 0
+        self.sizes: Counter[int] = Counter()  # batch size -> batches of that size the GPU ran
+
+    async def run(self, size: int, model_s: float) -> None:
+        async with self._serial.held():
+            self.batches += 1
+            self.requests += size
+            self.sizes[size] += 1
+            await _sleep(model_s, self.cost.time_scale)
+        _write_batches(self.cost, self.model, self.sizes)
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            "batches": self.batches,
+            "requests": self.requests,
+            "mean_batch": self.requests / self.batches if self.batches else 0.0,
+        }
+
+
 class LatencyPolicy:
     """``sample(obs, n)`` -> float32 ``[n, horizon, action_dim]`` after ``policy_s(batch)``."""
 
@@ -82,17 +108,10 @@ class LatencyPolicy:
         self.horizon, self.action_dim = cost.horizon, cost.action_dim
         self._rng = np.random.default_rng(seed)
         self._batcher = Batcher(self._run, cost.policy_max_batch, cost.batch_wait_s * cost.time_scale)
-        self._gpu = Serial()
-        self.batches = self.requests = 0
-        self.sizes: Counter[int] = Counter()  # batch size -> batches of that size the GPU ran
+        self._gpu = _SerialGpu(cost, "policy")
 
     async def _run(self, ns: list[int]) -> list[np.ndarray]:
-        async with self._gpu.held():
-            self.batches += 1
-            self.requests += len(ns)
-            self.sizes[len(ns)] += 1
-            await _sleep(self.cost.policy_s(len(ns)), self.cost.time_scale)
-        _write_batches(self.cost, "policy", self.sizes)
+        await self._gpu.run(len(ns), self.cost.policy_s(len(ns)))
         return [self._chunks(n) for n in ns]
 
     def _chunks(self, n: int) -> np.ndarray:
@@ -128,11 +147,7 @@ class LatencyPolicy:
         return await self._batcher.submit(int(n))
 
     def stats(self) -> dict[str, Any]:
-        return {
-            "batches": self.batches,
-            "requests": self.requests,
-            "mean_batch": self.requests / self.batches if self.batches else 0.0,
-        }
+        return self._gpu.stats()
 
 
 class LatencyWorldModel:
@@ -264,17 +279,10 @@ class LatencyCritic:
         self.cost = cost
         self._rng = np.random.default_rng(seed)
         self._batcher = Batcher(self._run, cost.critic_max_batch, cost.batch_wait_s * cost.time_scale)
-        self._gpu = Serial()
-        self.batches = self.requests = 0
-        self.sizes: Counter[int] = Counter()  # batch size -> batches of that size the GPU ran
+        self._gpu = _SerialGpu(cost, "critic")
 
     async def _run(self, pair_counts: list[int]) -> list[np.ndarray]:
-        async with self._gpu.held():
-            self.batches += 1
-            self.requests += len(pair_counts)
-            self.sizes[len(pair_counts)] += 1
-            await _sleep(self.cost.critic_s(len(pair_counts)), self.cost.time_scale)
-        _write_batches(self.cost, "critic", self.sizes)
+        await self._gpu.run(len(pair_counts), self.cost.critic_s(len(pair_counts)))
         return [self._rng.uniform(0.0, 1.0, p) for p in pair_counts]
 
     async def compare_sets(
@@ -301,11 +309,7 @@ class LatencyCritic:
         return await self._batcher.submit(len(frames_a))
 
     def stats(self) -> dict[str, Any]:
-        return {
-            "batches": self.batches,
-            "requests": self.requests,
-            "mean_batch": self.requests / self.batches if self.batches else 0.0,
-        }
+        return self._gpu.stats()
 
 
 # ------------------------------------------------------------------------------------------- loaders
