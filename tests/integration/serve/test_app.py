@@ -145,8 +145,7 @@ def app(tmp_path_factory):
         environ={},
         overrides={
             "steering": {"num_samples": N, "num_candidates": K, "horizon": H, "execute_steps": 16},
-            # 0.2 s: under a loaded full run the router spaced 8 concurrent requests past 0.02 s, so none met
-            "policy": {"backend": "fake", "path": "", "max_batch_size": 8, "batch_wait_timeout_s": 0.2},
+            "policy": {"backend": "fake", "path": "", "max_batch_size": 8, "batch_wait_timeout_s": 0.02},
             "worldmodel": {
                 "backend": "sim" if HAVE_SIM else "paint",
                 "workers": 0,
