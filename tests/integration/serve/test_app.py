@@ -56,8 +56,12 @@ except ImportError:
 TASK, IC, SIZE, H, K, N = "push-v3", 104, 64, 32, 4, 16
 
 
+HOLD_S = 2.0  # how long a batch holding a "hold" session keeps the model thread busy
+
+
 class FakePolicy:
-    """Cheap but real: ``n`` uniform chunks in [-1, 1], seeded by (session, seq), ``sample_many`` too."""
+    """Cheap but real: ``n`` uniform chunks in [-1, 1], seeded by (session, seq), ``sample_many`` too. A
+    batch with a session named ``hold`` takes ``HOLD_S``: what a test needs to know requests queue up."""
 
     def __init__(self, path=None, horizon: int = H, action_dim: int = 4) -> None:
         self.horizon, self.action_dim = horizon, action_dim
@@ -69,6 +73,8 @@ class FakePolicy:
         return self.sample_many([obs], n)[0]
 
     def sample_many(self, observations, n):
+        if any(o.session_id == "hold" for o in observations):
+            time.sleep(HOLD_S)
         out = []
         for o in observations:
             rng = np.random.default_rng([sum(o.session_id.encode()), o.seq])
@@ -197,22 +203,33 @@ def app(tmp_path_factory):
 
 
 def test_policy_batches_across_sessions(app):
+    """Requests that arrive while the model is busy form one batch. The model is held busy on purpose
+    (a "hold" session's batch), not by hoping 8 requests meet by timing: on a loaded machine they reach
+    the replica one by one, and a lone robot never waits."""
     policy, _, _ = app_handles()
-    before = _run(policy.handle.stats.remote())
     observations = [
         Observation(task=TASK, state=np.zeros(39, np.float32), session_id=f"s{i}", seq=i) for i in range(8)
     ]
+    hold = Observation(task=TASK, state=np.zeros(39, np.float32), session_id="hold", seq=0)
 
     async def many():
-        return await asyncio.gather(*(policy.sample(o, N) for o in observations))
+        before = (await policy.handle.stats.remote())["batches"]
+        held = asyncio.ensure_future(policy.sample(hold, N))
+        for _ in range(200):  # until the hold's batch is running on the model thread
+            if (await policy.handle.stats.remote())["batches"] > before:
+                break
+            await asyncio.sleep(0.01)
+        out = await asyncio.gather(*(policy.sample(o, N) for o in observations))
+        await held
+        return before, out
 
-    out = _run(many())
+    before, out = _run(many())
     assert [o.shape for o in out] == [(N, H, 4)] * 8
     assert not np.array_equal(out[0], out[1])  # each session got its own samples
     after = _run(policy.handle.stats.remote())
-    sizes = after["recent_batch_sizes"][len(before["recent_batch_sizes"]) :]
-    print(f"\n[serve] policy batch sizes for 8 concurrent sessions: {sizes}")
-    assert sum(sizes) == 8 and max(sizes) > 1
+    sizes = after["recent_batch_sizes"][-(after["batches"] - before) :]
+    print(f"\n[serve] policy batch sizes for 8 concurrent sessions behind a held one: {sizes}")
+    assert sizes[0] == 1 and sum(sizes[1:]) == 8 and max(sizes[1:]) > 1
 
 
 def test_worldmodel_frames_in_replica_are_real(app):
