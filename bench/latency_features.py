@@ -47,12 +47,16 @@ FEATURES: dict[str, dict[str, Any]] = {
     "switch": {"switch_delta": 0.1},
     "seam": {"seam": "tiebreak"},
 }
+# Arms beside the features (not in "all"): the trigger at the median FPS spread of fps_spread.json (it
+# skipped 50% of those re-plans, 6% of them informative), the threshold the -30% calls target needs.
+VARIANTS: dict[str, dict[str, Any]] = {"skip_p50": {"skip_spread": 4.2}}
 
 
 def arms(names: list[str]) -> dict[str, tuple[bool, dict[str, Any]]]:
     table: dict[str, tuple[bool, dict[str, Any]]] = {"base": (False, {}), "steered": (True, {})}
     table.update({name: (True, opts) for name, opts in FEATURES.items()})
     table["all"] = (True, {k: v for opts in FEATURES.values() for k, v in opts.items()})
+    table.update({name: (True, opts) for name, opts in VARIANTS.items()})
     unknown = [n for n in names if n not in table]
     if unknown:
         raise SystemExit(f"latency_features: --arms: unknown {unknown}; known: {sorted(table)}")
@@ -84,10 +88,33 @@ def capacities(items: list[str]) -> dict[str, Any]:
                 for pt in r["points"]
             }
             row[f"{arm}_from"] = f"{path}: {r['command']}"
+        row["throughput"] = throughput_at_capacity(row)
         out[name] = row
     if not out:
         out["reason"] = "no load-test reports given (--capacity PRESET=OFF.json,ON.json)"
     return out
+
+
+def throughput_at_capacity(row: dict[str, Any]) -> dict[str, Any]:
+    """Answered steps per second (model time) at the largest robot count that passes in both reports:
+    what the node delivers at equal robots and budget. Robots re-plan in a closed loop, so a skipped step
+    brings its robot back 1.6 s later instead of a whole step later: the trigger buys throughput (re-plans,
+    hence episodes, per node-hour) more than robots (docs/steering.md, "Capacity")."""
+    passed = [
+        int(n)
+        for n in row["off_points"]
+        if row["off_points"][n]["passed"] and row["on_points"].get(n, {}).get("passed")
+    ]
+    if not passed:
+        return {"robots": None, "reason": "no robot count passes with the features both off and on"}
+    n = str(max(passed))
+    off, on = row["off_points"][n]["steps_per_s"], row["on_points"][n]["steps_per_s"]
+    return {
+        "robots": int(n),
+        "off_steps_per_s": off,
+        "on_steps_per_s": on,
+        "gain": round(on / off - 1.0, 3) if off else None,
+    }
 
 
 def plot(report: dict[str, Any], path: Path) -> None:
