@@ -22,16 +22,21 @@ def test_all_is_every_feature_at_once_and_unknown_arms_are_refused():
     )
     with pytest.raises(SystemExit, match="unknown"):
         latency_features.arms(["nope"])
+    # A variant runs beside the features and does not change "all".
+    assert latency_features.arms(["skip_p50"])["skip_p50"] == (True, {"skip_spread": 4.2})
 
 
-def _report(path, capacity, skipped):
+def _report(path, capacity, skipped, points=None):
     point = {"robots": 4, "passed": True, "p99_s": 20.0, "fallback_rate": 0.0, "throughput_steps_per_s": 0.2}
     path.write_text(
         json.dumps(
             {
                 "capacity_robots": capacity,
                 "command": f"robocritic loadtest --out {path.name}",
-                "points": [{**point, "selections": {"skipped": skipped} if skipped else {}, "steps": 40}],
+                "points": [
+                    {**point, **extra, "selections": {"skipped": skipped} if skipped else {}, "steps": 40}
+                    for extra in (points or [{}])
+                ],
             }
         )
     )
@@ -47,3 +52,23 @@ def test_capacity_reads_both_reports(tmp_path):
     assert "reason" in latency_features.capacities([])
     with pytest.raises(SystemExit, match="PRESET=OFF.json,ON.json"):
         latency_features.capacities([f"paper-h100={off}"])
+
+
+def test_throughput_is_compared_at_the_largest_robot_count_both_pass(tmp_path):
+    off = _report(
+        tmp_path / "off.json",
+        4,
+        0,
+        [{"robots": 4, "throughput_steps_per_s": 0.18}, {"robots": 5, "passed": False}],
+    )
+    on = _report(
+        tmp_path / "on.json",
+        5,
+        9,
+        [{"robots": 4, "throughput_steps_per_s": 0.26}, {"robots": 5, "throughput_steps_per_s": 0.3}],
+    )
+    got = latency_features.capacities([f"paper-h100={off},{on}"])["paper-h100"]["throughput"]
+    assert got == {"robots": 4, "off_steps_per_s": 0.18, "on_steps_per_s": 0.26, "gain": 0.444}
+    none = _report(tmp_path / "none.json", 0, 0, [{"passed": False}])
+    got = latency_features.capacities([f"paper-h100={none},{on}"])["paper-h100"]["throughput"]
+    assert got["robots"] is None and "no robot count" in got["reason"]
