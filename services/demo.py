@@ -211,7 +211,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
         return 2
     from services.experiments.latency_report import arm_summary
     from services.experiments.runner import RunSpec, jobs_for, run_jobs, to_dicts
-    from services.worldmodel.factory import steering_defaults
+    from services.worldmodel.factory import with_steering_defaults
 
     if args.worldmodel:
         from services.experiments.arms import parse_worldmodel
@@ -219,12 +219,9 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
         backend, path = parse_worldmodel(args.worldmodel)
         wm = settings.worldmodel.model_copy(update={"backend": backend, "path": path})
         settings = settings.model_copy(update={"worldmodel": wm})
-    own = steering_defaults(
-        settings.worldmodel.backend, settings.worldmodel.path, settings.steering.model_fields_set
-    )
+    settings, own = with_steering_defaults(settings)
     if own:  # a learned world model's own steering defaults, unless the settings give them
         print(f"robocritic demo: steering {own} (the world model's steer_samples)", file=sys.stderr)
-        settings = settings.model_copy(update={"steering": settings.steering.model_copy(update=own)})
     robot = "full" if settings.worldmodel.backend == "sim" else "pixels"
     hz = (args.control_hz or settings.policy.control_hz) if args.real_time else 0.0
     if args.real_time and hz <= 0:

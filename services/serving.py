@@ -303,6 +303,16 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
         return 2
     settings = _with_ports(settings, args)
     problem = startup_problem(settings, args.mode)
+    if not problem:
+        from services.worldmodel.factory import with_steering_defaults
+
+        try:
+            settings, own = with_steering_defaults(settings)
+        except (OSError, ValueError) as exc:
+            problem = f"worldmodel.path: {exc}"
+        else:
+            if own:  # the learned world model's steer_samples, unless the settings give num_samples
+                print(f"{prog}: steering {own} (the world model's steer_samples)", file=sys.stderr)
     if problem:
         print(f"{prog}: {problem}", file=sys.stderr)
         return 2

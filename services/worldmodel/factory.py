@@ -17,7 +17,7 @@ from typing import Any
 
 from services.common.capabilities import WorldModel
 from services.common.registry import Registry
-from services.common.settings import WorldModelSettings
+from services.common.settings import Settings, WorldModelSettings
 
 Loader = Callable[..., WorldModel]
 PLUGINS = "robocritic.worldmodels"  # entry-point group of plug-in world models: name = "module:loader"
@@ -74,3 +74,13 @@ def steering_defaults(backend: str, path: str = "", given: Collection[str] = ())
         return {}
     n = FramePredConfig.load(folder).steer_samples
     return {"num_samples": n} if n > 0 and "num_samples" not in given else {}
+
+
+def with_steering_defaults(settings: Settings) -> tuple[Settings, dict[str, Any]]:
+    """``settings`` with its world model's own steering defaults (:func:`steering_defaults`) applied, and
+    what was applied: every command that serves or runs a learned world model steers it the same way."""
+    wm, st = settings.worldmodel, settings.steering
+    own = steering_defaults(wm.backend, wm.path, st.model_fields_set)
+    if not own:
+        return settings, {}
+    return settings.model_copy(update={"steering": st.model_copy(update=own)}), own

@@ -68,3 +68,18 @@ def test_steer_samples_is_a_checked_default_of_the_folder(tmp_path):
     assert steering_defaults("framepred", str(tmp_path), given={"num_samples"}) == {}
     assert steering_defaults("sim", str(tmp_path)) == {}
     assert steering_defaults("framepred", str(tmp_path / "missing")) == {}
+
+
+def test_the_settings_of_every_command_take_the_folders_steer_samples_unless_set(tmp_path):
+    from services.common.settings import load_settings
+    from services.worldmodel.factory import with_steering_defaults
+
+    tiny_config(steer_samples=20).save(tmp_path)
+    wm = {"backend": "framepred", "path": str(tmp_path)}
+    settings, own = with_steering_defaults(load_settings(environ={}, overrides={"worldmodel": wm}))
+    assert own == {"num_samples": 20} and settings.steering.num_samples == 20
+    given = load_settings(environ={}, overrides={"worldmodel": wm, "steering": {"num_samples": 64}})
+    settings, own = with_steering_defaults(given)
+    assert own == {} and settings.steering.num_samples == 64
+    env = load_settings(environ={"ROBOCRITIC_STEERING__NUM_SAMPLES": "48"}, overrides={"worldmodel": wm})
+    assert with_steering_defaults(env)[0].steering.num_samples == 48
