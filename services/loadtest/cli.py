@@ -278,6 +278,12 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
 
     cap = capacity(points)
     at_load = next(p for p in points if p["robots"] == load)
+    steps = sum(p["steps"] for p in points)
+    skipped = sum(p["selections"].get("skipped", 0) for p in points)
+    if skipped:  # the trigger's measured share moves the bound only by the shorter cycles it brings
+        ideal["at_skip_share"] = cost.ideal(
+            budget, k, margin_s=float(settings.steering.deadline_margin_s), skip_share=skipped / steps
+        )
     report = {
         "budget_s": budget,
         "points": points,

@@ -142,25 +142,37 @@ class CostModel:
         """One step on an idle node: policy, then the K videos, then the critic."""
         return self.policy_s(1) + self.world_model_s(k) + self.critic_s(1)
 
-    def ideal(self, budget_s: float, k: int, margin_s: float = 0.05) -> dict[str, Any]:
+    def ideal(
+        self, budget_s: float, k: int, margin_s: float = 0.05, skip_share: float = 0.0
+    ) -> dict[str, Any]:
         """The most robots any schedule could serve with every step within ``budget_s``.
 
         Each robot cycles plan -> execute (``think_s``); if every step meets the budget a cycle lasts at
         most ``budget_s + think_s``, so R robots ask for at least R / (budget_s + think_s) steps per second.
         The node finishes at most gpus / (K x gpus_per_video x video_s) steps per second; the critic at most
         max_batch / critic_s(max_batch); the policy likewise. And a lone step must fit the budget at all.
+
+        ``skip_share`` of the steps skipped by the adaptive trigger (policy only, no video or critic): they
+        cost the node nothing past the policy but bring their robot back after ``think_s``, so a robot's
+        mean cycle shrinks with its load: the video and critic bounds rise by s x think / (1 - s) seconds
+        of cycle, not by 1 / (1 - s).
         """
+        if not 0.0 <= skip_share < 1.0:
+            raise ValueError(f"skip_share must be in [0, 1), got {skip_share}")
+        s = skip_share
         cycle = budget_s + self.think_s
+        mean_cycle = (1.0 - s) * cycle + s * self.think_s  # per step, skipped or steered
         lone = self.lone_step_s(k)
         bounds = {
-            "world_model": self.gpus / (k * self.gpus_per_video * self.video_s) * cycle,
-            "critic": self.critic_max_batch / self.critic_s(self.critic_max_batch) * cycle,
-            "policy": self.policy_max_batch / self.policy_s(self.policy_max_batch) * cycle,
+            "world_model": self.gpus / (k * self.gpus_per_video * self.video_s) * mean_cycle / (1.0 - s),
+            "critic": self.critic_max_batch / self.critic_s(self.critic_max_batch) * mean_cycle / (1.0 - s),
+            "policy": self.policy_max_batch / self.policy_s(self.policy_max_batch) * mean_cycle,
         }
         limit = min(bounds, key=bounds.get)
         robots = 0 if lone > budget_s - margin_s else int(math.floor(bounds[limit] + 1e-9))
         return {
             "robots": robots,
+            "skip_share": s,
             "lone_step_s": lone,
             "bounds": bounds,
             "limited_by": "lone step over budget" if lone > budget_s - margin_s else limit,

@@ -32,6 +32,22 @@ def test_ideal_is_the_tightest_throughput_bound():
     assert slow.ideal(25.0, 5)["robots"] == math.floor(26.6 / 6.0)
 
 
+def test_skipped_steps_shorten_the_cycle_so_they_add_few_robots():
+    """Closed-loop robots: a skipped step brings its robot back after think_s, so a 30% skip share lifts
+    the video bound by 0.3 x 1.6 / 0.7 s of cycle (+2.6% on paper-h100), not by 1 / 0.7 (+43%)."""
+    cm = preset("paper-h100")
+    off, on = cm.ideal(25.0, 5), cm.ideal(25.0, 5, skip_share=0.3)
+    x = 8 / (5 * cm.video_s)
+    assert off["bounds"]["world_model"] == pytest.approx(x * 26.6)
+    assert on["bounds"]["world_model"] == pytest.approx(x * (26.6 + 0.3 * 1.6 / 0.7))
+    assert on["bounds"]["world_model"] / off["bounds"]["world_model"] == pytest.approx(1.026, abs=1e-3)
+    assert (off["robots"], on["robots"], on["skip_share"]) == (4, 4, 0.3)
+    # the policy runs on every step: its bound falls with the mean cycle
+    assert on["bounds"]["policy"] < off["bounds"]["policy"]
+    with pytest.raises(ValueError, match="skip_share"):
+        cm.ideal(25.0, 5, skip_share=1.0)
+
+
 def test_sequence_parallel_splits_a_video_across_slots():
     cm = PRESETS["paper-a100-sp8"]
     assert cm.video_s == pytest.approx(25 / (8 * 0.85))
