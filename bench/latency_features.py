@@ -49,7 +49,8 @@ FEATURES: dict[str, dict[str, Any]] = {
 }
 # Arms beside the features (not in "all"): the trigger at the median FPS spread of fps_spread.json (it
 # skipped 50% of those re-plans, 6% of them informative), the threshold the -30% calls target needs.
-VARIANTS: dict[str, dict[str, Any]] = {"skip_p50": {"skip_spread": 4.2}}
+# skip_mid: a sweep point between the two, run after both were measured (not a held-out choice).
+VARIANTS: dict[str, dict[str, Any]] = {"skip_p50": {"skip_spread": 4.2}, "skip_mid": {"skip_spread": 3.2}}
 
 
 def arms(names: list[str]) -> dict[str, tuple[bool, dict[str, Any]]]:
@@ -57,6 +58,13 @@ def arms(names: list[str]) -> dict[str, tuple[bool, dict[str, Any]]]:
     table.update({name: (True, opts) for name, opts in FEATURES.items()})
     table["all"] = (True, {k: v for opts in FEATURES.values() for k, v in opts.items()})
     table.update({name: (True, opts) for name, opts in VARIANTS.items()})
+    for name in names:  # skip@X: the trigger at skip_spread X (a threshold sweep)
+        head, at, value = name.partition("@")
+        if head == "skip" and at:
+            try:
+                table[name] = (True, {"skip_spread": float(value)})
+            except ValueError:
+                raise SystemExit(f"latency_features: --arms {name!r}: skip@SPREAD, a number") from None
     unknown = [n for n in names if n not in table]
     if unknown:
         raise SystemExit(f"latency_features: --arms: unknown {unknown}; known: {sorted(table)}")
@@ -157,6 +165,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--tasks", nargs="*", default=list(DEFAULT_TASKS))
     p.add_argument("--ics", type=int, default=4, help="held-out ICs per task (from the evaluation block)")
+    p.add_argument(
+        "--first-ic", type=int, default=EVAL_ICS.start, help="the first of them (a selection block)"
+    )
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--robots", type=int, default=1, help="robots stepping at once (1: no queueing)")
     p.add_argument("--control-hz", type=float, default=0.0, help="default: policy.control_hz")
@@ -192,6 +203,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.ics < 1 or args.seeds < 1 or args.robots < 1 or args.obs_noise < 0:
         print("latency_features: --ics, --seeds, --robots >= 1 and --obs-noise >= 0", file=sys.stderr)
         return 2
+    if not (EVAL_ICS.start <= args.first_ic and args.first_ic + args.ics <= EVAL_ICS.stop):
+        print(
+            f"latency_features: --first-ic/--ics: ICs must lie in the evaluation block "
+            f"[{EVAL_ICS.start}, {EVAL_ICS.stop})",
+            file=sys.stderr,
+        )
+        return 2
     chosen = arms(args.arms)
 
     from services.common.settings import load_settings
@@ -213,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"latency_features: the stack did not come up (see {log_path})", file=sys.stderr)
             return 1
         common = remote_robots(settings, server.address, "full", hz, args.obs_noise)
-        jobs = jobs_for(args.tasks, range(EVAL_ICS.start, EVAL_ICS.start + args.ics), range(args.seeds))
+        jobs = jobs_for(args.tasks, range(args.first_ic, args.first_ic + args.ics), range(args.seeds))
         for name, (steering, opts) in chosen.items():
             spec = RunSpec(steering=steering, options={"execute_steps": st.execute_steps, **opts}, **common)
             results[name] = run_jobs(spec, jobs, args.robots, desc=name)
@@ -225,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
         "capacity": capacity,
         "protocol": {
             "tasks": list(args.tasks),
-            "ics": [EVAL_ICS.start, EVAL_ICS.start + args.ics],
+            "ics": [args.first_ic, args.first_ic + args.ics],
             "seeds": args.seeds,
             "robots": args.robots,
             "control_hz": hz,

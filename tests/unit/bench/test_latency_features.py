@@ -24,6 +24,9 @@ def test_all_is_every_feature_at_once_and_unknown_arms_are_refused():
         latency_features.arms(["nope"])
     # A variant runs beside the features and does not change "all".
     assert latency_features.arms(["skip_p50"])["skip_p50"] == (True, {"skip_spread": 4.2})
+    assert latency_features.arms(["skip@3.5"]) == {"skip@3.5": (True, {"skip_spread": 3.5})}
+    with pytest.raises(SystemExit, match="skip@SPREAD"):
+        latency_features.arms(["skip@wide"])
 
 
 def _report(path, capacity, skipped, points=None):
