@@ -1,9 +1,10 @@
 """``robocritic worldmodel train --backend framepred``: train the frame predictor on branch episodes.
 
-The IC split follows the critic's rules (``services/critic/splits.py``) and keeps the split of the critic
-named by ``--split-from`` (default: the configured critic), so the initial conditions the critic is
-tested on are held out of the world model's training too, and its evaluation (``robocritic worldmodel
-eval``) scores both on starts neither has seen. The steering evaluation's ICs are never collected here.
+The IC split follows the critic's rules (``services/critic/splits.py``) and keeps the split named by
+``--split-from`` (default: the ``--init`` model's, else the configured critic's), so the initial
+conditions the critic is tested on are held out of the world model's training too, and its evaluation
+(``robocritic worldmodel eval``) scores both on starts neither has seen; a fine-tune on a grown store
+never moves an IC its initial model was tested on into training, nor the reverse. The steering evaluation's ICs are never collected here.
 Re-running with the same ``--out`` resumes from its ``train_state/`` (``--fresh`` starts over).
 """
 
@@ -28,7 +29,7 @@ def add_arguments(g: argparse._ArgumentGroup) -> None:
     g.add_argument(
         "--split-from",
         default=None,
-        help="a critic folder whose IC split is kept (default: the configured critic.path)",
+        help="a folder (critic or world model) whose IC split is kept (default: --init's, else critic.path)",
     )
     g.add_argument("--objective", choices=("regression", "flow"), default="regression")
     g.add_argument("--flow-steps", type=int, default=4, help="Euler steps at inference (flow objective)")
@@ -67,6 +68,16 @@ def _split(store: Any, episodes: list[int], split_from: str | None) -> Any:
     return split_ics(store, episodes, keep=keep)
 
 
+def _split_source(args: argparse.Namespace, settings: Any) -> str | None:
+    from services.critic.training.splits import SPLIT_FILE
+
+    if args.split_from is not None:
+        return str(args.split_from)
+    if args.init and (Path(args.init) / SPLIT_FILE).is_file():
+        return str(args.init)
+    return str(settings.critic.path) if settings.critic.path else None
+
+
 def run(args: argparse.Namespace, settings: Any) -> int:
     import torch
 
@@ -98,7 +109,7 @@ def run(args: argparse.Namespace, settings: Any) -> int:
             file=sys.stderr,
         )
         return 2
-    split = _split(store, eps, args.split_from if args.split_from is not None else settings.critic.path)
+    split = _split(store, eps, _split_source(args, settings))
     init = None
     if args.init:
         try:

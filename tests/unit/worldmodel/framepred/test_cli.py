@@ -63,7 +63,13 @@ def test_train_distil_fine_tune_and_evaluate(tmp_path, capsys):
 
     marked = json.loads((tmp_path / "distil" / "config.json").read_text())
     (tmp_path / "distil" / "config.json").write_text(json.dumps({**marked, "steer_samples": 7}))
+    # The initial model's IC split is kept (a moved IC proves it is read, not recomputed alike).
+    split = json.loads((tmp_path / "distil" / "split.json").read_text())
+    moved = [[t, ic, "val" if side != "val" else "train"] if i == 0 else [t, ic, side]
+             for i, (t, ic, side) in enumerate(split)]  # fmt: skip
+    (tmp_path / "distil" / "split.json").write_text(json.dumps(moved))
     assert _train(data, tmp_path / "tuned", "--init", str(tmp_path / "distil"), "--lr", "1e-4") == 0
+    assert json.loads((tmp_path / "tuned" / "split.json").read_text()) == moved
     tuned = load_model(tmp_path / "tuned")
     assert tuned.cfg.critic_weight == 0.0 and tuned.cfg.extra["init"] == str(tmp_path / "distil")
     assert tuned.cfg.steer_samples == 0  # a new model's N is measured, not inherited
