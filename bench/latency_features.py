@@ -47,19 +47,18 @@ FEATURES: dict[str, dict[str, Any]] = {
     "switch": {"switch_delta": 0.1},
     "seam": {"seam": "tiebreak"},
 }
-# Arms beside the features (not in "all"): the trigger at the median FPS spread of fps_spread.json (it
-# skipped 50% of those re-plans, 6% of them informative), the threshold the -30% calls target needs.
-# skip_mid: a sweep point between the two, run after both were measured (not a held-out choice).
-VARIANTS: dict[str, dict[str, Any]] = {"skip_p50": {"skip_spread": 4.2}, "skip_mid": {"skip_spread": 3.2}}
+# Named points of the trigger sweep (`skip@X` arms, not in "all"): the median FPS spread of
+# fps_spread.json (it skipped 50% of those re-plans, 6% of them informative), the threshold the -30% calls
+# target needs; skip_mid a point between the two, run after both were measured (not a held-out choice).
+SKIP_ALIASES: dict[str, str] = {"skip_p50": "skip@4.2", "skip_mid": "skip@3.2"}
 
 
 def arms(names: list[str]) -> dict[str, tuple[bool, dict[str, Any]]]:
     table: dict[str, tuple[bool, dict[str, Any]]] = {"base": (False, {}), "steered": (True, {})}
     table.update({name: (True, opts) for name, opts in FEATURES.items()})
     table["all"] = (True, {k: v for opts in FEATURES.values() for k, v in opts.items()})
-    table.update({name: (True, opts) for name, opts in VARIANTS.items()})
     for name in names:  # skip@X: the trigger at skip_spread X (a threshold sweep)
-        head, at, value = name.partition("@")
+        head, at, value = SKIP_ALIASES.get(name, name).partition("@")
         if head == "skip" and at:
             try:
                 table[name] = (True, {"skip_spread": float(value)})
@@ -67,7 +66,8 @@ def arms(names: list[str]) -> dict[str, tuple[bool, dict[str, Any]]]:
                 raise SystemExit(f"latency_features: --arms {name!r}: skip@SPREAD, a number") from None
     unknown = [n for n in names if n not in table]
     if unknown:
-        raise SystemExit(f"latency_features: --arms: unknown {unknown}; known: {sorted(table)}")
+        known = [*sorted(table), *SKIP_ALIASES, "skip@SPREAD"]
+        raise SystemExit(f"latency_features: --arms: unknown {unknown}; known: {known}")
     return {n: table[n] for n in names}
 
 

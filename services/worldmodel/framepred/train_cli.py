@@ -4,7 +4,8 @@ The IC split follows the critic's rules (``services/critic/splits.py``) and keep
 ``--split-from`` (default: the ``--init`` model's, else the configured critic's), so the initial
 conditions the critic is tested on are held out of the world model's training too, and its evaluation
 (``robocritic worldmodel eval``) scores both on starts neither has seen; a fine-tune on a grown store
-never moves an IC its initial model was tested on into training, nor the reverse. The steering evaluation's ICs are never collected here.
+never moves an IC its initial model was tested on into training, nor the reverse. The steering
+evaluation's ICs are never collected here.
 Re-running with the same ``--out`` resumes from its ``train_state/`` (``--fresh`` starts over).
 """
 
