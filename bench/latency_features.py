@@ -53,20 +53,29 @@ FEATURES: dict[str, dict[str, Any]] = {
 SKIP_ALIASES: dict[str, str] = {"skip_p50": "skip@4.2", "skip_mid": "skip@3.2"}
 
 
-def arms(names: list[str]) -> dict[str, tuple[bool, dict[str, Any]]]:
+def arms(names: list[str], skip_tasks: str = "") -> dict[str, tuple[bool, dict[str, Any]]]:
+    """The arms' (steering, session options); ``skip@tasks``: each task at its own threshold from
+    ``skip_tasks`` (a bench/skip_spread_tasks.py report; tasks it lacks never skip)."""
     table: dict[str, tuple[bool, dict[str, Any]]] = {"base": (False, {}), "steered": (True, {})}
     table.update({name: (True, opts) for name, opts in FEATURES.items()})
     table["all"] = (True, {k: v for opts in FEATURES.values() for k, v in opts.items()})
     for name in names:  # skip@X: the trigger at skip_spread X (a threshold sweep)
         head, at, value = SKIP_ALIASES.get(name, name).partition("@")
-        if head == "skip" and at:
+        if name == "skip@tasks":
+            if not skip_tasks:
+                raise SystemExit("latency_features: --arms skip@tasks needs --skip-tasks FILE")
+            table[name] = (
+                True,
+                {"skip_spread_tasks": json.loads(Path(skip_tasks).read_text())["thresholds"]},
+            )
+        elif head == "skip" and at:
             try:
                 table[name] = (True, {"skip_spread": float(value)})
             except ValueError:
                 raise SystemExit(f"latency_features: --arms {name!r}: skip@SPREAD, a number") from None
     unknown = [n for n in names if n not in table]
     if unknown:
-        known = [*sorted(table), *SKIP_ALIASES, "skip@SPREAD"]
+        known = [*sorted(table), *SKIP_ALIASES, "skip@SPREAD", "skip@tasks"]
         raise SystemExit(f"latency_features: --arms: unknown {unknown}; known: {known}")
     return {n: table[n] for n in names}
 
@@ -176,6 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     p.add_argument("--arms", nargs="*", default=["base", "steered", *FEATURES, "all"])
     p.add_argument("--out", default="bench/results/latency_features.json")
+    p.add_argument("--skip-tasks", default="", help="per-task thresholds for the skip@tasks arm")
     p.add_argument(
         "--capacity",
         action="append",
@@ -210,7 +220,7 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 2
-    chosen = arms(args.arms)
+    chosen = arms(args.arms, args.skip_tasks)
 
     from services.common.settings import load_settings
     from services.demo import ServerProcess, remote_robots
@@ -233,8 +243,22 @@ def main(argv: list[str] | None = None) -> int:
         common = remote_robots(settings, server.address, "full", hz, args.obs_noise)
         jobs = jobs_for(args.tasks, range(args.first_ic, args.first_ic + args.ics), range(args.seeds))
         for name, (steering, opts) in chosen.items():
-            spec = RunSpec(steering=steering, options={"execute_steps": st.execute_steps, **opts}, **common)
-            results[name] = run_jobs(spec, jobs, args.robots, desc=name)
+            per_task = opts.pop("skip_spread_tasks", None)
+            if per_task is None:
+                spec = RunSpec(
+                    steering=steering, options={"execute_steps": st.execute_steps, **opts}, **common
+                )
+                results[name] = run_jobs(spec, jobs, args.robots, desc=name)
+                continue
+            # Each task's sessions ask for its threshold, as steering.skip_spread_tasks would give them.
+            results[name] = []
+            for task in args.tasks:
+                threshold = {"skip_spread": float(per_task.get(task, 0.0))}
+                spec = RunSpec(
+                    steering=steering, options={"execute_steps": st.execute_steps, **threshold}, **common
+                )
+                results[name] += run_jobs(spec, [j for j in jobs if j.task == task], args.robots, desc=name)
+            opts["skip_spread_tasks"] = per_task
     finally:
         rc = server.stop()
     report = {

@@ -7,6 +7,7 @@ section of it) down explicitly.
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -48,6 +49,10 @@ class SteeringSettings(_Section):
     # Adaptive trigger: skip the world model and critic when the K FPS candidates' spread (their largest
     # pairwise distance in FPS's weighted joint space) is below this; candidate 0 is returned, "skipped".
     skip_spread: float = Field(0.0, ge=0)
+    # Per-task thresholds (the spread's scale differs by task): a session of a listed task that sets no
+    # skip_spread of its own gets its task's; other tasks get skip_spread. Chosen per task from steered
+    # episodes by bench/skip_spread_tasks.py.
+    skip_spread_tasks: dict[str, float] = Field(default_factory=dict)
     # Conservative switch: leave candidate 0 only for a winner with P(beats candidate 0) >= 0.5 + this.
     switch_delta: float = Field(0.0, ge=0, le=0.5)
     # Anytime tournament: at the world model's cut-off, vote among the candidates whose frames arrived
@@ -67,6 +72,14 @@ class SteeringSettings(_Section):
     speculate_state_tolerance: float = Field(0.05, ge=0)
     speculate_state_scale: tuple[float, ...] = ()
     speculate_image_tolerance: float = Field(0.0, ge=0)
+
+    @field_validator("skip_spread_tasks")
+    @classmethod
+    def _threshold_per_task(cls, v: dict[str, float]) -> dict[str, float]:
+        bad = [t for t, x in v.items() if not (math.isfinite(x) and x >= 0)]
+        if bad:
+            raise ValueError(f"skip_spread_tasks[{bad[0]!r}] must be a finite number >= 0")
+        return v
 
     @field_validator("speculate_state_scale")
     @classmethod

@@ -1,7 +1,9 @@
 """One arm's latency-feature figures for issue 19's reports (the demo's ``arms`` block): success ± its
 binomial standard error over the episodes, the robot's idle time per re-plan (the round trip it waited
 for each chunk: with a real-time robot, what pipelined steering hides), the episode's wall time,
-world-model calls per episode, the speculation hit rate and the seam jerk."""
+world-model calls per episode, the speculation hit rate and the seam jerk; the same per task, and per
+episode the FPS spreads and which re-plans the adaptive trigger skipped (what a per-task threshold is
+chosen from)."""
 
 from __future__ import annotations
 
@@ -14,6 +16,33 @@ from services.experiments.option_report import option_summary
 
 
 def arm_summary(results: Sequence[Any]) -> dict[str, Any]:
+    tasks = sorted({r.task for r in results})
+    return {
+        **_figures(results),
+        "tasks": {t: _task_figures([r for r in results if r.task == t]) for t in tasks},
+        "per_episode": [
+            {
+                "task": r.task,
+                "ic": r.ic,
+                "seed": r.seed,
+                "success": bool(r.success),
+                "replans": r.replans,
+                "skipped": r.skipped,
+                "fps_spread": [round(float(v), 4) for v in r.fps_spread],
+            }
+            for r in results
+        ],
+    }
+
+
+def _task_figures(results: Sequence[Any]) -> dict[str, Any]:
+    f = _figures(results)
+    opts = option_summary(results)
+    keep = ("episodes", "success", "se", "wm_calls_per_episode", "replans")
+    return {**{k: f[k] for k in keep}, "skipped_rate": opts["skipped_rate"], "fps_spread": opts["fps_spread"]}
+
+
+def _figures(results: Sequence[Any]) -> dict[str, Any]:
     n = len(results)
     p = float(np.mean([r.success for r in results])) if n else float("nan")
     waits = [ms for r in results for ms in r.step_ms]

@@ -106,7 +106,7 @@ def resolve_options(
         execute_steps=int(e),
         debias=bool(req.get("debias", s.debias)),
         seed=int(seed),
-        skip_spread=_number(req, "skip_spread", s.skip_spread, 0.0, math.inf),
+        skip_spread=_number(req, "skip_spread", s.skip_spread_tasks.get(task, s.skip_spread), 0.0, math.inf),
         switch_delta=_number(req, "switch_delta", s.switch_delta, 0.0, 0.5),
         anytime=bool(req.get("anytime", s.anytime)),
         seam=str(seam),

@@ -29,6 +29,15 @@ def test_all_is_every_feature_at_once_and_unknown_arms_are_refused():
         latency_features.arms(["skip@wide"])
 
 
+def test_the_per_task_arm_reads_its_thresholds_from_a_selection_report(tmp_path):
+    f = tmp_path / "t.json"
+    f.write_text(json.dumps({"thresholds": {"push-v3": 3.2, "hammer-v3": 0.0}}))
+    got = latency_features.arms(["skip@tasks"], str(f))
+    assert got == {"skip@tasks": (True, {"skip_spread_tasks": {"push-v3": 3.2, "hammer-v3": 0.0}})}
+    with pytest.raises(SystemExit, match="--skip-tasks"):
+        latency_features.arms(["skip@tasks"])
+
+
 def _report(path, capacity, skipped, points=None):
     point = {"robots": 4, "passed": True, "p99_s": 20.0, "fallback_rate": 0.0, "throughput_steps_per_s": 0.2}
     path.write_text(

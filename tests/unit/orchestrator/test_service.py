@@ -5,6 +5,7 @@ import time
 import numpy as np
 import pytest
 
+from services.common.settings import SteeringSettings
 from services.orchestrator.errors import (
     DeadlineExceeded,
     InvalidArgument,
@@ -258,6 +259,19 @@ def test_issue_19_options_are_session_options_with_the_servers_defaults():
         with pytest.raises(InvalidArgument) as e:
             svc.resolve_options(bad)
         assert e.value.field == field
+
+
+def test_a_sessions_trigger_threshold_defaults_to_its_tasks_then_the_servers():
+    s = settings()
+    st = s.steering.model_copy(update={"skip_spread": 0.2, "skip_spread_tasks": {"push": 3.5, "hammer": 0.0}})
+    svc = service(s=s.model_copy(update={"steering": st}))
+    assert svc.resolve_options({"task": "push"}).skip_spread == 3.5
+    assert svc.resolve_options({"task": "hammer"}).skip_spread == 0.0  # listed: never skips
+    assert svc.resolve_options({"task": "reach"}).skip_spread == 0.2  # not listed: the server's
+    assert svc.resolve_options({"task": "push", "skip_spread": 1.0}).skip_spread == 1.0  # the session's own
+    for bad in ({"push": -1.0}, {"push": math.nan}):
+        with pytest.raises(ValueError, match="skip_spread_tasks"):
+            SteeringSettings.model_validate({"skip_spread_tasks": bad})
 
 
 def test_seam_aware_sessions_measure_each_step_against_the_previous_chunks_tail():
