@@ -259,6 +259,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
                     num_samples=n,
                     num_candidates=k,
                     stats_file=stats_file,
+                    miss_rate=cost.spec_miss_rate,
                 )
                 pt = res.summary(scale, budget, args.max_fallback)
                 points.append(pt)
@@ -301,6 +302,8 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
             "num_candidates": k,
             "shed": bool(settings.steering.shed),
             "pace": bool(settings.steering.pace),
+            "skip_spread": float(settings.steering.skip_spread),
+            "speculate": bool(settings.steering.speculate),
         },
         "targets": {"max_fallback": args.max_fallback, "failed": 0, "p99_s_at_most": budget},
         "window": {"warmup_model_s": warmup, "duration_model_s": args.duration},

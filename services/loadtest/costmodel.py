@@ -50,6 +50,11 @@ class CostModel:
     # raw uniform noise (spreads ~9-10, which no trigger threshold skips). E.g. fps_spread.json's
     # "all" quantiles: the adaptive trigger (steering.skip_spread) then skips as it would on the testbed.
     spread_quantiles: tuple[tuple[float, float], ...] = ()
+    # ---- pipelined steering (session option speculate): the share of observations a robot sends off
+    # the world model's prediction (beyond any tolerance: a miss); the rest arrive as predicted (a hit).
+    # E.g. the testbed's measured miss share (bench/results/latency_features.json: none with the
+    # simulator world model at the documented noise; ~0.7 with the learned one).
+    spec_miss_rate: float = 0.0
     # ---- shapes of the outputs
     horizon: int = 32
     action_dim: int = 4
@@ -89,7 +94,7 @@ class CostModel:
             "frame_size",
             "time_scale",
         )
-        non_negative = ("critic_per_step_s", "policy_per_obs_s", "batch_wait_s", "think_s")
+        non_negative = ("critic_per_step_s", "policy_per_obs_s", "batch_wait_s", "think_s", "spec_miss_rate")
         for name in positive + non_negative:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
@@ -111,6 +116,8 @@ class CostModel:
                 raise ValueError(
                     f"cost model field {name!r}: must be an integer, got {getattr(self, name)!r}"
                 )
+        if self.spec_miss_rate > 1:
+            raise ValueError(f"cost model field 'spec_miss_rate': must be <= 1, got {self.spec_miss_rate}")
         if self.parallel_efficiency > 1:
             raise ValueError(
                 f"cost model field 'parallel_efficiency': must be <= 1, got {self.parallel_efficiency}"

@@ -38,6 +38,7 @@ import numpy as np
 from services.common.capabilities import ModelMetadata
 from services.common.deadlines import WouldMissDeadline
 from services.common.settings import WorldModelSettings
+from services.common.types import Observation
 from services.loadtest.costmodel import CostModel
 from services.loadtest.servers import Batcher, Serial, SlotPool
 from services.orchestrator.choice import fps_spread
@@ -150,9 +151,26 @@ class LatencyPolicy:
         return self._gpu.stats()
 
 
+def advance_state(state: np.ndarray, chunk: np.ndarray, steps: int) -> np.ndarray:
+    """The load test's stand-in dynamics, shared by its robots and the latency world model's predicted
+    observation: a ``[T, S]`` history rolls forward one row, the new row the last plus a small multiple of
+    the executed actions' mean (tiled over S); an ``[S]`` state is that row. What a hit or a miss then
+    depends on is only the noise a robot adds (``CostModel.spec_miss_rate``)."""
+    x = np.asarray(state, np.float32)
+    a = np.asarray(chunk, np.float32)
+    if a.ndim != 2 or not 1 <= int(steps) <= a.shape[0]:
+        raise ValueError(f"chunk must be [H, D] with 1 <= steps <= H, got {a.shape}, {steps}")
+    last = x[-1] if x.ndim == 2 else x
+    row = last + 0.01 * np.resize(a[: int(steps)].mean(axis=0), last.shape).astype(np.float32)
+    return np.concatenate([x[1:], row[None]]) if x.ndim == 2 else row
+
+
 class LatencyWorldModel:
     """``predict(obs, candidates [K, H, D])`` -> uint8 ``[K, s, s, 3]`` once all K videos have run on the
-    slot pool (frame k is filled with the value k, so a test can tell the candidates apart)."""
+    slot pool (frame k is filled with the value k, so a test can tell the candidates apart).
+    ``predict_observation`` (an ObservationPredictor, for pipelined steering) costs no GPU time: a video
+    model's prediction of the chosen candidate's frame at ``execute_steps`` is part of the video it
+    already made."""
 
     def __init__(self, cost: CostModel, shed: bool = True) -> None:
         self.cost, self.shed = cost, shed
@@ -240,6 +258,16 @@ class LatencyWorldModel:
         self.steps += 1
         self.refused += int(late[0])
         return [one(i) for i in range(k)]
+
+    def predict_observation(
+        self, obs: Any, chunk: np.ndarray, steps: int, images: bool = False
+    ) -> Observation:
+        """The observation after ``chunk[:steps]`` by :func:`advance_state`; with ``images`` the
+        robot's camera images unchanged (the load test's robots send the same frame at every step)."""
+        state = advance_state(obs.state, chunk, steps)
+        return Observation(
+            task=obs.task, state=state, images=dict(obs.images) if images else {}, seq=obs.seq + 1
+        )
 
     def join(self, parts: Sequence[np.ndarray]) -> np.ndarray:
         return np.concatenate([np.asarray(p) for p in parts])

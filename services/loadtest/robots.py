@@ -5,7 +5,9 @@ window count. A robot refused with an error (RESOURCE_EXHAUSTED, DEADLINE_EXCEED
 failed request, waits one execution period and tries again.
 
 The robot needs no simulator: the latency models ignore the observation's content, so a robot sends a
-small state history and a 32x32 raw camera frame, and only the timing of its loop matters.
+small state history and a 32x32 raw camera frame, and only the timing of its loop matters. Its state
+moves as the latency world model predicts (``advance_state``), except for the ``miss_rate`` share of
+observations, so a speculating session's hits and misses come out of the real pipelining code.
 """
 
 from __future__ import annotations
@@ -23,8 +25,8 @@ import grpc
 import numpy as np
 
 from services.common.types import Observation
-from services.loadtest.latency import batches_file
-from services.orchestrator.client import RobotClient
+from services.loadtest.latency import advance_state, batches_file
+from services.orchestrator.client import Chunk, RobotClient
 
 STATE_DIM, IMAGE = 39, 32
 
@@ -38,6 +40,7 @@ class StepSample:
     error: str = ""  # status code name of a failed request
     robot: int = -1
     selection: str = ""  # a steered step not from the full tournament: "skipped" or "partial" (issue 19)
+    speculation: str = ""  # a speculating session's step: "hit", "miss" or "none" (pipelined steering)
 
 
 @dataclass
@@ -75,6 +78,16 @@ class PointResult:
             "failed_p99_s": round(float(np.percentile(refused, 99)), 3) if refused.size else None,
             "fallback_reasons": dict(Counter(s.reason for s in ok if s.fallback)),
             "selections": dict(Counter(s.selection for s in ok if s.selection and not s.fallback)),
+            "speculation": dict(Counter(s.speculation for s in ok if s.speculation)),
+            "speculation_latency_s": {
+                o: {
+                    "min": round(float(v.min()), 3),
+                    "p50": round(float(np.median(v)), 3),
+                    "max": round(float(v.max()), 3),
+                }
+                for o in sorted({s.speculation for s in ok if s.speculation})
+                for v in [np.array([s.latency_s for s in ok if s.speculation == o]) / time_scale]
+            },
             "throughput_steps_per_s": round(len(ok) / (self.window_s / time_scale), 4)
             if self.window_s
             else 0.0,
@@ -119,6 +132,18 @@ def observation(rng: np.random.Generator, task: str) -> Observation:
     return Observation(task=task, state=state, images={"corner": image})
 
 
+def next_observation(
+    obs: Observation, chunk: Chunk | None, rng: np.random.Generator, miss_rate: float
+) -> Observation:
+    """What the robot observes after executing ``chunk``: the state :func:`advance_state` predicts, and
+    with probability ``miss_rate`` a state far off it (a miss for any sensible tolerance); the next seq.
+    No chunk (the step failed): the same state again."""
+    state = obs.state if chunk is None else advance_state(obs.state, chunk.actions, chunk.execute_steps)
+    if miss_rate and rng.random() < miss_rate:
+        state = state + np.float32(1.0)
+    return Observation(task=obs.task, state=state, images=obs.images, seq=obs.seq + 1)
+
+
 def _read_batches(stats_file: str) -> dict[str, dict[str, int]]:
     """The latency policy's and critic's batch-size histograms so far ({} for a model that wrote none)."""
     out: dict[str, dict[str, int]] = {}
@@ -152,6 +177,7 @@ def _robot(
     out: list[StepSample],
     setup_errors: list[str],
     lock: threading.Lock,
+    miss_rate: float = 0.0,
 ) -> None:
     rng = np.random.default_rng(i)
     t_open, t_end = window
@@ -172,6 +198,7 @@ def _robot(
         obs = observation(rng, opts["task"])
         while time.monotonic() < t_end:
             t0 = time.monotonic()
+            chunk = None
             try:
                 chunk = client.step(obs, timeout=step_timeout_s)
                 sample = StepSample(
@@ -181,6 +208,7 @@ def _robot(
                     chunk.fallback_reason,
                     robot=i,
                     selection=chunk.selection,
+                    speculation=chunk.speculation,
                 )
             except grpc.RpcError as exc:
                 sample = StepSample(t0, time.monotonic() - t0, error=exc.code().name, robot=i)
@@ -188,6 +216,7 @@ def _robot(
                 with lock:
                     out.append(sample)
             time.sleep(think_s * scale)
+            obs = next_observation(obs, chunk, rng, miss_rate)
         try:
             client.end_session("unknown", timeout=step_timeout_s)
         except grpc.RpcError as exc:
@@ -210,6 +239,7 @@ def run_point(
     num_candidates: int,
     stats_file: str = "",
     task: str = "loadtest",
+    miss_rate: float = 0.0,
 ) -> PointResult:
     """One load point: ``robots`` robots for ``warmup_s + duration_s`` model seconds; starts spread over
     ``cycle_s``; steps starting in the last ``duration_s`` are measured."""
@@ -246,6 +276,7 @@ def run_point(
                 samples,
                 setup_errors,
                 lock,
+                miss_rate,
             ),
         )
         for i in range(robots)

@@ -130,6 +130,26 @@ def test_past_capacity_steps_are_shed_at_once_and_goodput_holds(tmp_path):
     assert on["steered_steps_per_s"] > off["steered_steps_per_s"]
 
 
+def test_speculating_robots_are_answered_by_hits_and_misses_as_they_move(tmp_path):
+    # 1 robot, 7.3 model-s steps and 1.6 s of execution: a hit's plan started 1.6 s before its
+    # observation arrived, so it waits ~5.7 s; a miss plans afresh (~7.3 s); half the observations miss.
+    proc, rep = _run(
+        tmp_path,
+        "--preset", "distilled-a100", "--time-scale", "0.02", "--robots", "1", "--load", "1",
+        "--duration", "200", "--warmup", "20", "--cost", "spec_miss_rate=0.5",
+        "--set", "steering.speculate=true",
+    )  # fmt: skip
+    assert rep is not None, proc.stderr
+    (p,) = rep["points"]
+    assert rep["steering"]["speculate"] is True and rep["cost_model"]["spec_miss_rate"] == 0.5
+    spec = p["speculation"]
+    assert spec.get("hit", 0) >= 3 and spec.get("miss", 0) >= 3, p
+    assert p["failed"] == 0 and p["fallback_rate"] == 0.0, p
+    lat = p["speculation_latency_s"]
+    assert lat["hit"]["max"] < lat["miss"]["min"], lat  # every hit was answered sooner than any miss
+    assert lat["miss"]["p50"] - lat["hit"]["p50"] > 1.0, lat  # by about the execution it planned behind
+
+
 @pytest.mark.timeout(240)
 def test_the_stack_under_test_can_run_the_models_in_ray_serve(tmp_path):
     # time scale 0.1, not 0.02: each step also pays Serve's real hops (70-145 ms on 2-CPU boxes, measured),

@@ -28,6 +28,13 @@ def test_lists_and_bools_from_overrides():
     assert s.steering.gripper_dims == (2, 3) and s.steering.debias is True
 
 
+def test_per_task_trigger_thresholds_from_an_override():
+    s = load_settings(overrides=['steering.skip_spread_tasks={"push-v3": 5.5, assembly-v3: 3.2}'], environ={})
+    assert s.steering.skip_spread_tasks == {"push-v3": 5.5, "assembly-v3": 3.2}
+    with pytest.raises(ValidationError, match="skip_spread_tasks"):
+        load_settings(overrides=["steering.skip_spread_tasks={push-v3: -1}"], environ={})
+
+
 @pytest.mark.parametrize(
     "bad, field",
     [

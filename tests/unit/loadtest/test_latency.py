@@ -234,3 +234,44 @@ def test_candidate_spreads_follow_the_given_quantiles_and_survive_a_json_round_t
     for bad in (((0.5, 1.0), (0.2, 2.0)), ((0.1, -1.0),), ("x",)):
         with pytest.raises(ValueError, match="spread_quantiles"):
             preset("paper-h100").with_(spread_quantiles=bad)
+
+
+def test_the_predicted_observation_is_the_one_a_robot_sends_unless_it_misses():
+    from services.common.capabilities import ObservationPredictor
+    from services.loadtest.robots import next_observation
+    from services.orchestrator.client import Chunk
+
+    wm = latency.LatencyWorldModel(CostModel())
+    assert isinstance(wm, ObservationPredictor)  # what pipelined steering is declared by
+    rng = np.random.default_rng(0)
+    obs = Observation(
+        task="t",
+        state=rng.normal(size=(2, 39)).astype(np.float32),
+        seq=4,
+        images={"c": np.zeros((4, 4, 3), np.uint8)},
+    )
+    actions = rng.normal(size=(32, 4)).astype(np.float32)
+    predicted = wm.predict_observation(obs, actions, 16)
+    assert predicted.seq == 5 and predicted.images == {} and predicted.state.shape == (2, 39)
+    np.testing.assert_array_equal(predicted.state[0], obs.state[1])  # the history rolled forward
+    assert not np.allclose(predicted.state[1], obs.state[1])  # the executed actions moved the state
+    assert set(wm.predict_observation(obs, actions, 16, images=True).images) == {"c"}
+    chunk = Chunk(seq=4, actions=actions, execute_steps=16, chosen_index=0, fallback=False, fallback_reason="",
+                  fallback_detail="", dropped_observations=0, timings_ms={})  # fmt: skip
+    hit = next_observation(obs, chunk, rng, miss_rate=0.0)
+    np.testing.assert_array_equal(hit.state, predicted.state)
+    assert hit.seq == 5 and hit.images is obs.images
+    missed = next_observation(obs, chunk, rng, miss_rate=1.0)
+    assert np.linalg.norm(missed.state - predicted.state) > 1.0  # beyond any sensible tolerance
+    again = next_observation(obs, None, rng, miss_rate=0.0)  # the step failed: same state, next seq
+    np.testing.assert_array_equal(again.state, obs.state)
+    assert again.seq == 5
+    with pytest.raises(ValueError, match="steps"):
+        wm.predict_observation(obs, actions, 0)
+
+
+def test_a_miss_rate_outside_0_1_is_refused():
+    with pytest.raises(ValueError, match="spec_miss_rate"):
+        CostModel(spec_miss_rate=1.5)
+    with pytest.raises(ValueError, match="spec_miss_rate"):
+        CostModel(spec_miss_rate=-0.1)

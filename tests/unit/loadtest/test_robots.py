@@ -8,7 +8,7 @@ def test_summary_counts_fallbacks_and_failures_and_keeps_a_timeline_in_model_sec
         StepSample(10.0, 2.0, robot=0),
         StepSample(10.5, 0.025, True, "world_model_shed", robot=1),
         StepSample(11.0, 0.005, error="RESOURCE_EXHAUSTED", robot=2),
-        StepSample(12.0, 2.4, robot=0, selection="partial"),
+        StepSample(12.0, 2.4, robot=0, selection="partial", speculation="hit"),
     ]
     out = PointResult(3, window_s=4.0, samples=samples).summary(
         time_scale=0.25, budget_s=25.0, max_fallback=0.01
@@ -16,6 +16,8 @@ def test_summary_counts_fallbacks_and_failures_and_keeps_a_timeline_in_model_sec
     assert out["steps"] == 3 and out["failed"] == 1 and out["errors"] == {"RESOURCE_EXHAUSTED": 1}
     assert out["fallback_rate"] == pytest.approx(1 / 3, abs=1e-4) and not out["passed"]
     assert out["fallback_reasons"] == {"world_model_shed": 1} and out["selections"] == {"partial": 1}
+    assert out["speculation"] == {"hit": 1}
+    assert out["speculation_latency_s"] == {"hit": {"min": 9.6, "p50": 9.6, "max": 9.6}}
     assert out["timeline"] == [
         [0, 0.0, 8.0, ""],
         [1, 2.0, 0.1, "world_model_shed"],
