@@ -9,6 +9,11 @@ Rules that keep it safe:
   memory: another replica, a dropped observation or an eviction just means no speculation (``none``);
 - on a hit the wait for the rest of the plan is bounded by the real step's own budget: past it the
   plan is cut and answers with its base sample (fallback ``speculation_deadline``), like a late step;
+- the plan's own deadline is the one the real step will have: the session's deadline counted from when
+  that observation is expected (the reply plus the session's last measured gap to its next observation),
+  so a plan is not shed for a budget shorter than the robot's;
+- a plan that fell back by itself (shed, late, a model error) is not used: the real observation is
+  planned afresh (``none``, ``fell_back``), so a fallback is always the base draw for the real state;
 - everything discarded is cancelled. A sync model's call already running on its thread cannot be
   interrupted: the fresh plan's call on that model queues behind it (docs/orchestrator.md).
 """
@@ -20,6 +25,7 @@ import dataclasses
 import logging
 import math
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any
 
@@ -58,6 +64,9 @@ class Pipeline:
         self.margin_s = float(margin_s)
         self._mono = monotonic
         self.table = Speculations(max_sessions)
+        # Per session, the last gap from a reply to the next observation (the robot's execution).
+        self._gaps: OrderedDict[str, float] = OrderedDict()
+        self._max_sessions = max_sessions
         self._no_predictor = False  # a Serve deployment said its backend predicts none: stop asking
 
     @property
@@ -80,6 +89,8 @@ class Pipeline:
         seq would have: its seed, the session's deadline); ``previous``: its seam tail."""
         seq = obs.seq + 1
         now = self._mono()
+        lead = min(self._gaps.get(session_id, 0.0), options.deadline_s)
+        options = options.with_(deadline_s=options.deadline_s + lead)
         if not self.available:
             self.table.put(session_id, Speculation(seq, now, reason="no_predictor"))
             return
@@ -153,6 +164,7 @@ class Pipeline:
         if spec.seq != obs.seq:
             spec.cancel()
             return Outcome(NONE, "seq_gap"), None
+        self._note_gap(session_id, t_recv - spec.started_at)
         if not spec.live:
             return Outcome(NONE, spec.reason), None
         try:
@@ -182,6 +194,8 @@ class Pipeline:
         if spec.task.cancelled() or spec.task.exception() is not None:
             return Outcome(NONE, "failed"), None
         result: StepResult = spec.task.result()
+        if result.fallback and not cut_short:  # the plan fell back by itself: plan the real state
+            return Outcome(NONE, "fell_back", verdict.state_distance, verdict.image_distance), None
         if cut_short and result.fallback_reason == "draining":
             result = dataclasses.replace(
                 result,
@@ -195,11 +209,19 @@ class Pipeline:
     def _left(self, budget: Callable[[], float]) -> float:
         return max(0.0, budget() - self.margin_s)
 
+    def _note_gap(self, session_id: str, gap_s: float) -> None:
+        self._gaps[session_id] = max(0.0, gap_s)
+        self._gaps.move_to_end(session_id)
+        while len(self._gaps) > self._max_sessions:
+            self._gaps.popitem(last=False)
+
     def drop(self, session_id: str) -> None:
         self.table.drop(session_id)
+        self._gaps.pop(session_id, None)
 
     def cancel_all(self) -> None:
         self.table.clear()
+        self._gaps.clear()
 
 
 def _finite(x: float) -> float:

@@ -164,3 +164,62 @@ def test_a_speculation_never_takes_a_slot_a_real_step_waits_for():
         assert svc.limiter.active in (0, 1) and svc.limiter.waiting == 0
 
     asyncio.run(main())
+
+
+class _FailingOnCue(PredictingWorldModel):
+    """Its video model raises while ``failing`` is set (a replica that died under the speculation)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.failing = False
+
+    def predict(self, obs, cands):
+        if self.failing:
+            raise RuntimeError("replica lost")
+        return super().predict(obs, cands)
+
+
+def test_a_speculation_that_fell_back_is_not_used_the_real_state_is_planned_afresh():
+    async def main():
+        wm = _FailingOnCue()
+        svc = service(wm=wm)
+        sid = (await svc.open_session({"task": "push", "speculate": True, "seed": 3})).session_id
+        obs0 = dataclasses.replace(observation(0), images={})
+        wm.failing = True
+        first = await svc.step(sid, obs0)  # the fresh plan falls back, and so does its speculation
+        assert first.result.fallback and first.result.fallback_reason == "world_model_error"
+        await _settle(svc)
+        wm.failing = False
+        obs1 = robot_next(obs0, first.result.actions, first.result.execute_steps)
+        reply = await svc.step(sid, obs1)
+        assert reply.speculation.result == "none" and reply.speculation.reason == "fell_back"
+        assert not reply.result.fallback  # planned afresh on the real observation, steered
+
+    asyncio.run(main())
+
+
+def test_a_speculation_gets_the_real_steps_deadline_counted_from_when_its_observation_is_due():
+    async def main():
+        svc = service()
+        sid = (await svc.open_session({"task": "push", "speculate": True, "deadline_s": 2.0})).session_id
+        seen: list[float] = []
+        plan = svc.steerer.step
+
+        async def recording(obs, options=None, **kw):
+            seen.append(options.deadline_s)
+            return await plan(obs, options, **kw)
+
+        svc.steerer.step = recording
+        obs = dataclasses.replace(observation(0), images={})
+        reply = await svc.step(sid, obs)
+        await _settle(svc)
+        assert seen[-1] == pytest.approx(2.0)  # no gap measured yet: the session's deadline
+        for _ in range(2):
+            await asyncio.sleep(0.3)  # the robot executes
+            obs = robot_next(obs, reply.result.actions, reply.result.execute_steps)
+            reply = await svc.step(sid, obs)
+            assert reply.speculation.result == "hit"
+            await _settle(svc)
+        assert 2.3 <= seen[-1] < 2.6, seen  # the deadline plus the gap the robot took
+
+    asyncio.run(main())
