@@ -15,9 +15,13 @@ together). The anytime tournament needs a world model that returns candidates on
 handles, the load test's latency model), which the embedded simulator world model does not: it is
 measured by ``bench/results/anytime_loadtest.json``, not here.
 
+Trigger sweeps: ``skip@X`` arms (the trigger at ``skip_spread`` X) and ``skip@tasks`` (each task at its
+own threshold from ``--skip-tasks``, a ``bench/skip_spread_tasks.py`` report chosen on another block).
+
 Writes ``bench/results/latency_features.json`` (``{"arms": {NAME: {"success", "se",
-"idle_s_per_replan", "episode_wall_s", "wm_calls_per_episode", "spec_hit_rate", "seam_jerk", ...}},
-"options", "protocol", "command"}``) and ``latency_features.png``.
+"idle_s_per_replan", "episode_wall_s", "wm_calls_per_episode", "spec_hit_rate", "seam_jerk", ...,
+"tasks": {TASK: ...}, "per_episode": [...]}}, "options", "protocol", "command"}``) and
+``latency_features.png``.
 """
 
 from __future__ import annotations

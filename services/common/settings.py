@@ -72,6 +72,9 @@ class SteeringSettings(_Section):
     speculate_state_tolerance: float = Field(0.05, ge=0)
     speculate_state_scale: tuple[float, ...] = ()
     speculate_image_tolerance: float = Field(0.0, ge=0)
+    # A session whose last 8 checked speculations hit less often than this stops speculating (but for a
+    # probe every 4th step): a miss's plan is thrown-away GPU work. 0: always speculate.
+    speculate_min_hit_rate: float = Field(0.0, ge=0, le=1)
 
     @field_validator("skip_spread_tasks")
     @classmethod

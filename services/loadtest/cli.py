@@ -304,6 +304,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
             "pace": bool(settings.steering.pace),
             "skip_spread": float(settings.steering.skip_spread),
             "speculate": bool(settings.steering.speculate),
+            "speculate_min_hit_rate": float(settings.steering.speculate_min_hit_rate),
         },
         "targets": {"max_fallback": args.max_fallback, "failed": 0, "p99_s_at_most": budget},
         "window": {"warmup_model_s": warmup, "duration_model_s": args.duration},

@@ -14,6 +14,9 @@ Rules that keep it safe:
   so a plan is not shed for a budget shorter than the robot's;
 - a plan that fell back by itself (shed, late, a model error) is not used: the real observation is
   planned afresh (``none``, ``fell_back``), so a fallback is always the base draw for the real state;
+- with ``min_hit_rate`` set, a session whose recent speculations mostly missed stops speculating
+  (``none``, ``low_hit_rate``) but for a probe every ``PROBE_EVERY`` steps: a miss's plan is GPU work
+  thrown away, which a loaded node pays for in robots;
 - everything discarded is cancelled. A sync model's call already running on its thread cannot be
   interrupted: the fresh plan's call on that model queues behind it (docs/orchestrator.md).
 """
@@ -25,7 +28,7 @@ import dataclasses
 import logging
 import math
 import time
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from collections.abc import Callable
 from typing import Any
 
@@ -48,6 +51,10 @@ from services.orchestrator.steerer import Steerer, StepOptions, StepResult
 
 log = logging.getLogger(__name__)
 
+HIT_WINDOW = 8  # the speculations a session's hit rate is taken over
+MIN_CHECKED = 4  # the hit rate gates a session only once this many were checked
+PROBE_EVERY = 4  # a gated session still speculates on every PROBE_EVERY-th seq, so its rate can recover
+
 
 class Pipeline:
     def __init__(
@@ -59,6 +66,7 @@ class Pipeline:
         margin_s: float = 0.05,
         monotonic: Callable[[], float] = time.monotonic,
         max_sessions: int = 4096,
+        min_hit_rate: float = 0.0,
     ) -> None:
         self.steerer, self.limiter, self.tolerance = steerer, limiter, tolerance
         self.margin_s = float(margin_s)
@@ -66,7 +74,10 @@ class Pipeline:
         self.table = Speculations(max_sessions)
         # Per session, the last gap from a reply to the next observation (the robot's execution).
         self._gaps: OrderedDict[str, float] = OrderedDict()
+        # Per session, its last HIT_WINDOW checked speculations (True: a hit).
+        self._checked: OrderedDict[str, deque[bool]] = OrderedDict()
         self._max_sessions = max_sessions
+        self.min_hit_rate = float(min_hit_rate)
         self._no_predictor = False  # a Serve deployment said its backend predicts none: stop asking
 
     @property
@@ -93,6 +104,9 @@ class Pipeline:
         options = options.with_(deadline_s=options.deadline_s + lead)
         if not self.available:
             self.table.put(session_id, Speculation(seq, now, reason="no_predictor"))
+            return
+        if self._gated(session_id, seq):
+            self.table.put(session_id, Speculation(seq, now, reason="low_hit_rate"))
             return
         if not await self.limiter.try_hold():
             self.table.put(session_id, Speculation(seq, now, reason="busy"))
@@ -175,6 +189,7 @@ class Pipeline:
             if self.tolerance.image > 0 and predicted.images and not obs.images and images is not None:
                 obs = dataclasses.replace(obs, images=await images.decode_async())
             verdict = check(obs, predicted, self.tolerance)
+            self._note_checked(session_id, verdict.hit)
             if not verdict.hit:
                 spec.cancel()
                 return Outcome(
@@ -215,13 +230,29 @@ class Pipeline:
         while len(self._gaps) > self._max_sessions:
             self._gaps.popitem(last=False)
 
+    def _note_checked(self, session_id: str, hit: bool) -> None:
+        seen = self._checked.pop(session_id, None) or deque(maxlen=HIT_WINDOW)
+        seen.append(hit)
+        self._checked[session_id] = seen
+        while len(self._checked) > self._max_sessions:
+            self._checked.popitem(last=False)
+
+    def _gated(self, session_id: str, seq: int) -> bool:
+        """Whether this session's recent hit rate is below ``min_hit_rate`` (and ``seq`` is no probe)."""
+        seen = self._checked.get(session_id)
+        if not self.min_hit_rate or seen is None or len(seen) < MIN_CHECKED or seq % PROBE_EVERY == 0:
+            return False
+        return sum(seen) / len(seen) < self.min_hit_rate
+
     def drop(self, session_id: str) -> None:
         self.table.drop(session_id)
         self._gaps.pop(session_id, None)
+        self._checked.pop(session_id, None)
 
     def cancel_all(self) -> None:
         self.table.clear()
         self._gaps.clear()
+        self._checked.clear()
 
 
 def _finite(x: float) -> float:

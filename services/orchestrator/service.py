@@ -81,7 +81,12 @@ class SteeringService:
             st.speculate_state_tolerance, tuple(st.speculate_state_scale), st.speculate_image_tolerance
         )
         self.pipeline = Pipeline(
-            steerer, self.limiter, tolerance, margin_s=st.deadline_margin_s, monotonic=monotonic
+            steerer,
+            self.limiter,
+            tolerance,
+            margin_s=st.deadline_margin_s,
+            monotonic=monotonic,
+            min_hit_rate=st.speculate_min_hit_rate,
         )
         self.draining = False
         self.steps = InFlight()

@@ -223,3 +223,26 @@ def test_a_speculation_gets_the_real_steps_deadline_counted_from_when_its_observ
         assert 2.3 <= seen[-1] < 2.6, seen  # the deadline plus the gap the robot took
 
     asyncio.run(main())
+
+
+def test_a_session_whose_speculations_keep_missing_stops_speculating_but_probes():
+    async def main():
+        s = settings()
+        st = s.steering.model_copy(update={"speculate_state_tolerance": 0.05, "speculate_min_hit_rate": 0.5})
+        steerer = Steerer(SeededStatePolicy(), PredictingWorldModel(), ValueCritic())
+        svc = SteeringService(steerer, MemorySessionStore(60), s.model_copy(update={"steering": st}))
+        sid = (await svc.open_session({"task": "push", "speculate": True})).session_id
+        obs = dataclasses.replace(observation(0), images={})
+        seen = []
+        for _ in range(10):
+            reply = await svc.step(sid, obs)
+            seen.append((reply.speculation.result, reply.speculation.reason))
+            await _settle(svc)
+            obs = robot_next(obs, reply.result.actions, reply.result.execute_steps, noise=0.5)  # always off
+        gated = ("none", "low_hit_rate")
+        assert seen[:5] == [("none", "first_step")] + [("miss", "state")] * 4, seen
+        assert seen[5:8] == [gated] * 3, seen  # 4 checked, none hit: seqs 5-7 plan only afresh
+        assert seen[8] == ("miss", "state") and seen[9] == gated, seen  # seq 8 probes
+        assert steerer.worldmodel.predictions == 5  # seqs 1-4 and the probe
+
+    asyncio.run(main())
