@@ -104,6 +104,7 @@ def capacities(items: list[str]) -> dict[str, Any]:
                     "fallback_rate": pt["fallback_rate"],
                     "steps_per_s": pt["throughput_steps_per_s"],
                     "skipped": pt["selections"].get("skipped", 0),
+                    "speculation": pt.get("speculation", {}),
                     "steps": pt["steps"],
                 }
                 for pt in r["points"]
