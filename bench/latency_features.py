@@ -68,10 +68,14 @@ def arms(names: list[str], skip_tasks: str = "") -> dict[str, tuple[bool, dict[s
         if name == "skip@tasks":
             if not skip_tasks:
                 raise SystemExit("latency_features: --arms skip@tasks needs --skip-tasks FILE")
-            table[name] = (
-                True,
-                {"skip_spread_tasks": json.loads(Path(skip_tasks).read_text())["thresholds"]},
-            )
+            try:
+                thresholds = json.loads(Path(skip_tasks).read_text())["thresholds"]
+            except (OSError, ValueError, KeyError, TypeError) as exc:
+                raise SystemExit(
+                    f"latency_features: --skip-tasks {skip_tasks}: not a skip_spread_tasks.py report "
+                    f"with `thresholds` ({type(exc).__name__})"
+                ) from None
+            table[name] = (True, {"skip_spread_tasks": {str(t): float(x) for t, x in thresholds.items()}})
         elif head == "skip" and at:
             try:
                 table[name] = (True, {"skip_spread": float(value)})
@@ -248,7 +252,7 @@ def main(argv: list[str] | None = None) -> int:
         common = remote_robots(settings, server.address, "full", hz, args.obs_noise)
         jobs = jobs_for(args.tasks, range(args.first_ic, args.first_ic + args.ics), range(args.seeds))
         for name, (steering, opts) in chosen.items():
-            per_task = opts.pop("skip_spread_tasks", None)
+            per_task = opts.get("skip_spread_tasks")
             if per_task is None:
                 spec = RunSpec(
                     steering=steering, options={"execute_steps": st.execute_steps, **opts}, **common
@@ -263,7 +267,6 @@ def main(argv: list[str] | None = None) -> int:
                     steering=steering, options={"execute_steps": st.execute_steps, **threshold}, **common
                 )
                 results[name] += run_jobs(spec, [j for j in jobs if j.task == task], args.robots, desc=name)
-            opts["skip_spread_tasks"] = per_task
     finally:
         rc = server.stop()
     report = {

@@ -89,8 +89,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-lost", type=int, default=1, help="episodes the choice may lose in all")
     p.add_argument("--out", default="bench/results/skip_spread_tasks.json")
     args = p.parse_args(argv)
-    reports = [json.loads(Path(f).read_text()) for f in args.reports]
-    table = options(reports)
+    try:
+        reports = [json.loads(Path(f).read_text()) for f in args.reports]
+        table = options(reports)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        print(
+            f"skip_spread_tasks: {' '.join(args.reports)}: not latency_features reports with per-task "
+            f"figures ({type(exc).__name__}: {exc})",
+            file=sys.stderr,
+        )
+        return 2
     picked = choose(table, args.max_lost)
     report = next(r for r in reports if "steered" in r["arms"])
     steered = report["arms"]["steered"]

@@ -36,6 +36,11 @@ def test_the_per_task_arm_reads_its_thresholds_from_a_selection_report(tmp_path)
     assert got == {"skip@tasks": (True, {"skip_spread_tasks": {"push-v3": 3.2, "hammer-v3": 0.0}})}
     with pytest.raises(SystemExit, match="--skip-tasks"):
         latency_features.arms(["skip@tasks"])
+    f.write_text("{}")
+    with pytest.raises(SystemExit, match="thresholds"):
+        latency_features.arms(["skip@tasks"], str(f))
+    with pytest.raises(SystemExit, match="not a skip_spread_tasks.py report"):
+        latency_features.arms(["skip@tasks"], str(tmp_path / "missing.json"))
 
 
 def _report(path, capacity, skipped, points=None):

@@ -88,3 +88,14 @@ def test_a_report_without_the_arms_it_needs_is_refused():
     r["options"] = {"steered": {}}
     with pytest.raises(SystemExit, match="skip@X"):
         skip_spread_tasks.options([r])
+
+
+def test_unreadable_or_old_reports_are_a_one_line_error(tmp_path, capsys):
+    old = tmp_path / "old.json"
+    r = _report()
+    del r["arms"]["steered"]["tasks"]  # a report from before the per-task figures
+    old.write_text(json.dumps(r))
+    for bad in (str(old), str(tmp_path / "missing.json")):
+        assert skip_spread_tasks.main([bad, "--out", str(tmp_path / "t.json")]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("skip_spread_tasks:") and err.count("\n") == 1
