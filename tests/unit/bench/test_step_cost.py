@@ -29,8 +29,9 @@ def test_quick_run_writes_the_report(tmp_path):
     for stage in ("policy", "world_model", "critic"):
         floor = r["floors_ms"][stage]
         # floors are CPU time, measured apart in the same run; the world model's is most of its work
-        # (its render), so on a busy box it can land a few percent above the stage's own p50
-        assert 0 < floor < 1.25 * r["stages_cpu_ms"]["after"][stage]["p50"]
+        # (its render), so on a busy box it lands above the stage's own p50 (1.38x seen with a second
+        # measurement running beside it): 2x still catches a floor in the wrong units or of the wrong work
+        assert 0 < floor < 2.0 * r["stages_cpu_ms"]["after"][stage]["p50"]
     # the committed steering-eval reports' figures, and where each came from
     after = json.loads((REPO / "bench/results/steering_eval_learned.json").read_text())
     assert (
