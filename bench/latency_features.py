@@ -187,6 +187,7 @@ def main(argv: list[str] | None = None) -> int:
         "--first-ic", type=int, default=EVAL_ICS.start, help="the first of them (a selection block)"
     )
     p.add_argument("--seeds", type=int, default=1)
+    p.add_argument("--first-seed", type=int, default=0, help="the first of the seeds (another draw)")
     p.add_argument("--robots", type=int, default=1, help="robots stepping at once (1: no queueing)")
     p.add_argument("--control-hz", type=float, default=0.0, help="default: policy.control_hz")
     p.add_argument(
@@ -219,8 +220,11 @@ def main(argv: list[str] | None = None) -> int:
         out.write_text(json.dumps(report, indent=1) + "\n")
         print(f"wrote capacity into {out}: {json.dumps(capacity)[:300]}")
         return 0
-    if args.ics < 1 or args.seeds < 1 or args.robots < 1 or args.obs_noise < 0:
-        print("latency_features: --ics, --seeds, --robots >= 1 and --obs-noise >= 0", file=sys.stderr)
+    if args.ics < 1 or args.seeds < 1 or args.robots < 1 or args.obs_noise < 0 or args.first_seed < 0:
+        print(
+            "latency_features: --ics, --seeds, --robots >= 1 and --obs-noise, --first-seed >= 0",
+            file=sys.stderr,
+        )
         return 2
     if not (EVAL_ICS.start <= args.first_ic and args.first_ic + args.ics <= EVAL_ICS.stop):
         print(
@@ -250,7 +254,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"latency_features: the stack did not come up (see {log_path})", file=sys.stderr)
             return 1
         common = remote_robots(settings, server.address, "full", hz, args.obs_noise)
-        jobs = jobs_for(args.tasks, range(args.first_ic, args.first_ic + args.ics), range(args.seeds))
+        jobs = jobs_for(
+            args.tasks,
+            range(args.first_ic, args.first_ic + args.ics),
+            range(args.first_seed, args.first_seed + args.seeds),
+        )
         for name, (steering, opts) in chosen.items():
             per_task = opts.get("skip_spread_tasks")
             if per_task is None:
@@ -277,6 +285,7 @@ def main(argv: list[str] | None = None) -> int:
             "tasks": list(args.tasks),
             "ics": [args.first_ic, args.first_ic + args.ics],
             "seeds": args.seeds,
+            "first_seed": args.first_seed,
             "robots": args.robots,
             "control_hz": hz,
             "execute_steps": st.execute_steps,
