@@ -35,11 +35,12 @@ def arm_summary(results: Sequence[Any]) -> dict[str, Any]:
     }
 
 
+_TASK_KEYS = ("episodes", "success", "se", "wm_calls_per_episode", "replans", "skipped_rate", "fps_spread")
+
+
 def _task_figures(results: Sequence[Any]) -> dict[str, Any]:
     f = _figures(results)
-    opts = option_summary(results)
-    keep = ("episodes", "success", "se", "wm_calls_per_episode", "replans")
-    return {**{k: f[k] for k in keep}, "skipped_rate": opts["skipped_rate"], "fps_spread": opts["fps_spread"]}
+    return {k: f[k] for k in _TASK_KEYS}
 
 
 def _figures(results: Sequence[Any]) -> dict[str, Any]:
@@ -64,6 +65,8 @@ def _figures(results: Sequence[Any]) -> dict[str, Any]:
         "idle_s_on_miss": _mean_wait(results, "miss"),
         "seam_jerk": opts["seam_jerk"],
         "replans": replans,
+        "skipped_rate": opts["skipped_rate"],
+        "fps_spread": opts["fps_spread"],
     }
 
 

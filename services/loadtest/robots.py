@@ -80,13 +80,8 @@ class PointResult:
             "selections": dict(Counter(s.selection for s in ok if s.selection and not s.fallback)),
             "speculation": dict(Counter(s.speculation for s in ok if s.speculation)),
             "speculation_latency_s": {
-                o: {
-                    "min": round(float(v.min()), 3),
-                    "p50": round(float(np.median(v)), 3),
-                    "max": round(float(v.max()), 3),
-                }
+                o: _spread([s.latency_s / time_scale for s in ok if s.speculation == o])
                 for o in sorted({s.speculation for s in ok if s.speculation})
-                for v in [np.array([s.latency_s for s in ok if s.speculation == o]) / time_scale]
             },
             "throughput_steps_per_s": round(len(ok) / (self.window_s / time_scale), 4)
             if self.window_s
@@ -124,6 +119,15 @@ class PointResult:
             and out["fallback_rate"] <= max_fallback
         )
         return out
+
+
+def _spread(xs: list[float]) -> dict[str, float]:
+    v = np.asarray(xs)
+    return {
+        "min": round(float(v.min()), 3),
+        "p50": round(float(np.median(v)), 3),
+        "max": round(float(v.max()), 3),
+    }
 
 
 def observation(rng: np.random.Generator, task: str) -> Observation:

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from services.common.capabilities import NoObservationPredictor
+from services.common.settings import SteeringSettings
 from services.common.types import Observation
 from services.orchestrator.admission import Limiter
 from services.orchestrator.speculation import (
@@ -72,13 +73,30 @@ class Pipeline:
         self.margin_s = float(margin_s)
         self._mono = monotonic
         self.table = Speculations(max_sessions)
-        # Per session, the last gap from a reply to the next observation (the robot's execution).
-        self._gaps: OrderedDict[str, float] = OrderedDict()
-        # Per session, its last HIT_WINDOW checked speculations (True: a hit).
-        self._checked: OrderedDict[str, deque[bool]] = OrderedDict()
+        self._history: OrderedDict[str, _History] = OrderedDict()  # recent sessions only, like the table
         self._max_sessions = max_sessions
         self.min_hit_rate = float(min_hit_rate)
         self._no_predictor = False  # a Serve deployment said its backend predicts none: stop asking
+
+    @classmethod
+    def from_settings(
+        cls,
+        steerer: Steerer,
+        limiter: Limiter,
+        st: SteeringSettings,
+        monotonic: Callable[[], float] = time.monotonic,
+    ) -> Pipeline:
+        tolerance = Tolerance(
+            st.speculate_state_tolerance, tuple(st.speculate_state_scale), st.speculate_image_tolerance
+        )
+        return cls(
+            steerer,
+            limiter,
+            tolerance,
+            margin_s=st.deadline_margin_s,
+            monotonic=monotonic,
+            min_hit_rate=st.speculate_min_hit_rate,
+        )
 
     @property
     def available(self) -> bool:
@@ -100,7 +118,8 @@ class Pipeline:
         seq would have: its seed, the session's deadline); ``previous``: its seam tail."""
         seq = obs.seq + 1
         now = self._mono()
-        lead = min(self._gaps.get(session_id, 0.0), options.deadline_s)
+        seen = self._history.get(session_id)
+        lead = min(seen.gap_s if seen else 0.0, options.deadline_s)
         options = options.with_(deadline_s=options.deadline_s + lead)
         if not self.available:
             self.table.put(session_id, Speculation(seq, now, reason="no_predictor"))
@@ -178,7 +197,7 @@ class Pipeline:
         if spec.seq != obs.seq:
             spec.cancel()
             return Outcome(NONE, "seq_gap"), None
-        self._note_gap(session_id, t_recv - spec.started_at)
+        self._of(session_id).gap_s = max(0.0, t_recv - spec.started_at)
         if not spec.live:
             return Outcome(NONE, spec.reason), None
         try:
@@ -189,7 +208,7 @@ class Pipeline:
             if self.tolerance.image > 0 and predicted.images and not obs.images and images is not None:
                 obs = dataclasses.replace(obs, images=await images.decode_async())
             verdict = check(obs, predicted, self.tolerance)
-            self._note_checked(session_id, verdict.hit)
+            self._of(session_id).checked.append(verdict.hit)
             if not verdict.hit:
                 spec.cancel()
                 return Outcome(
@@ -224,35 +243,37 @@ class Pipeline:
     def _left(self, budget: Callable[[], float]) -> float:
         return max(0.0, budget() - self.margin_s)
 
-    def _note_gap(self, session_id: str, gap_s: float) -> None:
-        self._gaps[session_id] = max(0.0, gap_s)
-        self._gaps.move_to_end(session_id)
-        while len(self._gaps) > self._max_sessions:
-            self._gaps.popitem(last=False)
-
-    def _note_checked(self, session_id: str, hit: bool) -> None:
-        seen = self._checked.pop(session_id, None) or deque(maxlen=HIT_WINDOW)
-        seen.append(hit)
-        self._checked[session_id] = seen
-        while len(self._checked) > self._max_sessions:
-            self._checked.popitem(last=False)
+    def _of(self, session_id: str) -> _History:
+        """The session's history, made most recent (the least recent beyond ``max_sessions`` go)."""
+        seen = self._history.pop(session_id, None) or _History()
+        self._history[session_id] = seen
+        while len(self._history) > self._max_sessions:
+            self._history.popitem(last=False)
+        return seen
 
     def _gated(self, session_id: str, seq: int) -> bool:
         """Whether this session's recent hit rate is below ``min_hit_rate`` (and ``seq`` is no probe)."""
-        seen = self._checked.get(session_id)
-        if not self.min_hit_rate or seen is None or len(seen) < MIN_CHECKED or seq % PROBE_EVERY == 0:
+        seen = self._history.get(session_id)
+        if not self.min_hit_rate or seen is None or len(seen.checked) < MIN_CHECKED or seq % PROBE_EVERY == 0:
             return False
-        return sum(seen) / len(seen) < self.min_hit_rate
+        return sum(seen.checked) / len(seen.checked) < self.min_hit_rate
 
     def drop(self, session_id: str) -> None:
         self.table.drop(session_id)
-        self._gaps.pop(session_id, None)
-        self._checked.pop(session_id, None)
+        self._history.pop(session_id, None)
 
     def cancel_all(self) -> None:
         self.table.clear()
-        self._gaps.clear()
-        self._checked.clear()
+        self._history.clear()
+
+
+@dataclasses.dataclass
+class _History:
+    """What a session's past speculations tell the next: the last gap from a reply to the next
+    observation (the robot's execution), and the last HIT_WINDOW checked ones (True: a hit)."""
+
+    gap_s: float = 0.0
+    checked: deque[bool] = dataclasses.field(default_factory=lambda: deque(maxlen=HIT_WINDOW))
 
 
 def _finite(x: float) -> float:

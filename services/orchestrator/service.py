@@ -47,7 +47,6 @@ from services.orchestrator.sessions import (
     SessionStoreError,
     StaleStep,
 )
-from services.orchestrator.speculation import Tolerance
 from services.orchestrator.steerer import Steerer, StepFailed, StepOptions, StepResult
 from services.orchestrator.tails import Tails
 
@@ -76,18 +75,7 @@ class SteeringService:
         self.limiter = Limiter(self.orch.max_concurrent_steps, self.orch.max_queued_steps)
         self._base_options = StepOptions.from_settings(settings.steering)
         self.tails = Tails()  # each session's unexecuted chunk tail, for seam-aware selection
-        st = settings.steering
-        tolerance = Tolerance(
-            st.speculate_state_tolerance, tuple(st.speculate_state_scale), st.speculate_image_tolerance
-        )
-        self.pipeline = Pipeline(
-            steerer,
-            self.limiter,
-            tolerance,
-            margin_s=st.deadline_margin_s,
-            monotonic=monotonic,
-            min_hit_rate=st.speculate_min_hit_rate,
-        )
+        self.pipeline = Pipeline.from_settings(steerer, self.limiter, settings.steering, monotonic)
         self.draining = False
         self.steps = InFlight()
         self.models = ModelsMetadata()  # until start(): what the steering settings say
