@@ -1,0 +1,170 @@
+"""Which re-plans decide an episode, and what the adaptive trigger can see of them beforehand (issue 19, item 3).
+
+    python bench/replan_value.py --ics 120 130 --out bench/results/replan_value.json
+
+``bench/fps_spread.py`` calls a re-plan informative when some but not all of its K candidates succeed
+*within the chunk*: only the last re-plans of an episode can be. A grasp decided three chunks before the
+success is invisible to it, which is why a trigger chosen on it lost episodes in the loop. Here each
+re-plan's value is the episode's: along a base-policy episode (candidate 0 executed at every re-plan, the
+policy seeded as the steering evaluation seeds it), for every re-plan ``r`` and candidate ``j`` of its K,
+the episode is run again with ``j`` executed at ``r`` and the base policy everywhere else. Simulator and
+seeds are deterministic, so the prefix before ``r`` is the base episode's; a re-plan is *decisive* when its
+K forced episodes do not all end alike (a perfect critic could change the outcome there, given a base
+policy afterwards: an upper bound on what steering at one re-plan can change).
+
+Beside each re-plan's outcomes it records what a trigger knows before any world-model call: the FPS
+spread over the whole chunk (what ``steering.skip_spread`` compares) and over the executed part, the
+spread of the gripper command over the executed part, the re-plan index and the proprio state.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import shlex
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # this checkout's services, whichever is installed
+
+_W: dict[str, Any] = {}
+
+
+def _load(policy_path: str) -> None:
+    """Once per worker, on its first episode (a Pool initializer that raises is restarted forever)."""
+    if _W:
+        return
+    import torch
+
+    from services.experiments.protocol import max_steps_per_task
+    from services.policy.factory import make_policy
+
+    torch.set_num_threads(1)
+    _W["policy"] = make_policy("diffusion", policy_path)
+    _W["max_steps"] = max_steps_per_task(policy_path)
+
+
+def features(cands: np.ndarray, weights: np.ndarray, execute: int, gripper_dim: int = 3) -> dict[str, float]:
+    """What a trigger can compute from the K candidates ``[K, H, D]`` before calling any model."""
+    from services.orchestrator.choice import fps_spread
+
+    grip = cands[:, :execute, gripper_dim].mean(axis=1)
+    spread = fps_spread(cands, weights)
+    # How far the candidates move, in the spread's metric: a slow, fine motion's candidates can disagree
+    # in proportion while their spread is small.
+    motion = float(np.sqrt(np.sum((cands.mean(axis=0) * weights) ** 2)))
+    return {
+        "spread": round(spread, 4),
+        "spread_exec": round(fps_spread(cands[:, :execute], weights), 4),
+        "grip_spread": round(float(grip.max() - grip.min()), 4),
+        "motion": round(motion, 4),
+        "spread_rel": round(spread / max(motion, 1e-6), 4),
+    }
+
+
+def episode(job: tuple[str, int, int, int, int, str]) -> dict[str, Any]:
+    """One base episode and its forced re-runs: per re-plan the features and the K episode outcomes."""
+    from services.experiments.selectors import replan_seed
+    from services.orchestrator.selection import dimension_weights, farthest_point_sample
+    from services.sim.env import SimEnv
+    from services.sim.rollout import EXECUTE_STEPS, run_episode
+
+    task, ic, seed, n, k, policy_path = job
+    _load(policy_path)
+    policy, max_steps = _W["policy"], _W["max_steps"].get(task, 150)
+    cache: dict[tuple[int, bytes], np.ndarray] = {}
+    seen: dict[int, dict[str, Any]] = {}
+
+    def candidates(obs: Any) -> np.ndarray:
+        key = (int(obs.seq), np.asarray(obs.state, np.float64).tobytes())
+        if key not in cache:  # the prefix before a forced re-plan is the base episode's: sampled once
+            samples = policy.sample(obs, n, seed=replan_seed(seed, ic, task, obs.seq))
+            w = dimension_weights(samples.shape[2])
+            cache[key] = samples[farthest_point_sample(samples, k, w)]
+        return cache[key]
+
+    def run(force: tuple[int, int] | None) -> bool:
+        def choose(obs: Any) -> np.ndarray:
+            cands = candidates(obs)
+            if force is None and obs.seq not in seen:
+                w = dimension_weights(cands.shape[2])
+                state = np.asarray(obs.state, np.float64)
+                seen[int(obs.seq)] = {
+                    **features(cands, w, EXECUTE_STEPS),
+                    "state": [round(float(x), 4) for x in (state[-1] if state.ndim == 2 else state)],
+                }
+            return cands[force[1]] if force is not None and obs.seq == force[0] else cands[0]
+
+        env.set_initial_condition(ic)
+        ep = run_episode(env, choose, execute_steps=EXECUTE_STEPS, max_steps=max_steps, seed=seed)
+        return bool(ep.success)
+
+    t0 = time.monotonic()
+    env = SimEnv(task, ic, camera="corner", size=64)
+    try:
+        base = run(None)
+        replans = []
+        for r in sorted(seen):
+            outcomes = [base] + [run((r, j)) for j in range(1, k)]
+            replans.append({"replan": r, **seen[r], "outcomes": outcomes})
+    finally:
+        env.close()
+    print(
+        f"{task} ic {ic} seed {seed}: {len(replans)} re-plans, base {base}, "
+        f"decisive {sum(len(set(x['outcomes'])) > 1 for x in replans)}, {time.monotonic() - t0:.0f} s",
+        file=sys.stderr,
+        flush=True,
+    )
+    return {"task": task, "ic": ic, "seed": seed, "success": base, "replans": replans}
+
+
+def main(argv: list[str] | None = None) -> int:
+    from services.sim.tasks import DEFAULT_TASKS
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--tasks", nargs="*", default=list(DEFAULT_TASKS))
+    p.add_argument("--ics", nargs=2, type=int, default=[120, 130], metavar=("START", "STOP"))
+    p.add_argument("--seeds", nargs="*", type=int, default=[0])
+    p.add_argument("--num-samples", type=int, default=100)
+    p.add_argument("--num-candidates", type=int, default=5)
+    p.add_argument("--policy", default="services/assets/policy")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--out", default="bench/results/replan_value.json")
+    args = p.parse_args(argv)
+    if args.ics[0] >= args.ics[1] or args.num_candidates < 2 or args.workers < 1:
+        p.error("--ics START STOP needs START < STOP; --num-candidates >= 2; --workers >= 1")
+
+    jobs = [
+        (t, ic, s, args.num_samples, args.num_candidates, args.policy)
+        for t in args.tasks
+        for ic in range(*args.ics)
+        for s in args.seeds
+    ]
+    t0 = time.monotonic()
+    with mp.get_context("spawn").Pool(args.workers) as pool:
+        episodes = pool.map(episode, jobs, chunksize=1)
+    report = {
+        "command": "python " + " ".join(shlex.quote(a) for a in sys.argv),
+        "note": "base-policy episodes; per re-plan the K forced episodes' outcomes (candidate j executed "
+        "there, the base policy elsewhere; outcomes[0] is the base episode) and the trigger's features",
+        "num_samples": args.num_samples,
+        "num_candidates": args.num_candidates,
+        "wall_s": round(time.monotonic() - t0, 1),
+        "episodes": episodes,
+    }
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(report) + "\n")
+    rows = [r for e in episodes for r in e["replans"]]
+    decisive = [len(set(r["outcomes"])) > 1 for r in rows]
+    print(f"{len(episodes)} episodes, {len(rows)} re-plans, {sum(decisive)} decisive", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
