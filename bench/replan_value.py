@@ -50,16 +50,31 @@ def _load(policy_path: str) -> None:
     _W["max_steps"] = max_steps_per_task(policy_path)
 
 
-def features(cands: np.ndarray, weights: np.ndarray, execute: int, gripper_dim: int = 3) -> dict[str, float]:
-    """What a trigger can compute from the K candidates ``[K, H, D]`` before calling any model."""
+def features(
+    cands: np.ndarray,
+    weights: np.ndarray,
+    execute: int,
+    samples: np.ndarray | None = None,
+    gripper_dim: int = 3,
+) -> dict[str, float]:
+    """What a trigger can compute from the K candidates ``[K, H, D]`` (and the N ``samples`` they were
+    kept from) before calling any model."""
     from services.orchestrator.choice import fps_spread
+    from services.orchestrator.selection import chunk_distances
 
     grip = cands[:, :execute, gripper_dim].mean(axis=1)
     spread = fps_spread(cands, weights)
     # How far the candidates move, in the spread's metric: a slow, fine motion's candidates can disagree
     # in proportion while their spread is small.
     motion = float(np.sqrt(np.sum((cands.mean(axis=0) * weights) ** 2)))
+    k_d = chunk_distances(cands, weights)[np.triu_indices(len(cands), 1)]
+    extra = {}
+    if samples is not None:  # robust dispersion of the whole draw: the diameter FPS finds is its extremes
+        n_d = chunk_distances(samples, weights)[np.triu_indices(len(samples), 1)]
+        extra = {"n_p50": round(float(np.median(n_d)), 4), "n_p90": round(float(np.percentile(n_d, 90)), 4)}
     return {
+        "spread_mean": round(float(k_d.mean()), 4),
+        **extra,
         "spread": round(spread, 4),
         "spread_exec": round(fps_spread(cands[:, :execute], weights), 4),
         "grip_spread": round(float(grip.max() - grip.min()), 4),
@@ -78,25 +93,25 @@ def episode(job: tuple[str, int, int, int, int, str]) -> dict[str, Any]:
     task, ic, seed, n, k, policy_path = job
     _load(policy_path)
     policy, max_steps = _W["policy"], _W["max_steps"].get(task, 150)
-    cache: dict[tuple[int, bytes], np.ndarray] = {}
+    cache: dict[tuple[int, bytes], tuple[np.ndarray, dict[str, float]]] = {}
     seen: dict[int, dict[str, Any]] = {}
 
-    def candidates(obs: Any) -> np.ndarray:
+    def candidates(obs: Any) -> tuple[np.ndarray, dict[str, float]]:
         key = (int(obs.seq), np.asarray(obs.state, np.float64).tobytes())
         if key not in cache:  # the prefix before a forced re-plan is the base episode's: sampled once
             samples = policy.sample(obs, n, seed=replan_seed(seed, ic, task, obs.seq))
             w = dimension_weights(samples.shape[2])
-            cache[key] = samples[farthest_point_sample(samples, k, w)]
+            cands = samples[farthest_point_sample(samples, k, w)]
+            cache[key] = cands, features(cands, w, EXECUTE_STEPS, samples)
         return cache[key]
 
     def run(force: tuple[int, int] | None) -> bool:
         def choose(obs: Any) -> np.ndarray:
-            cands = candidates(obs)
+            cands, feats = candidates(obs)
             if force is None and obs.seq not in seen:
-                w = dimension_weights(cands.shape[2])
                 state = np.asarray(obs.state, np.float64)
                 seen[int(obs.seq)] = {
-                    **features(cands, w, EXECUTE_STEPS),
+                    **feats,
                     "state": [round(float(x), 4) for x in (state[-1] if state.ndim == 2 else state)],
                 }
             return cands[force[1]] if force is not None and obs.seq == force[0] else cands[0]

@@ -7,8 +7,10 @@ would execute a candidate that succeeds if any does. So a skipped re-plan costs,
 ``any(outcomes) - mean(outcomes)`` episodes (the K forced outcomes stand in for candidate 0's chance, less
 noisy than candidate 0's own). For each signal and each share of re-plans skipped (the threshold at that
 quantile of the signal, skipping the lowest), the report gives the expected episodes lost per 100 and
-the share of decisive re-plans skipped; the *oracle* row skips the re-plans that cost least, the floor
-no signal can beat, and *random* the cost of skipping blind.
+the share of decisive re-plans skipped (and a PNG beside the JSON); the *oracle* row skips the re-plans that cost least, the floor
+no signal can beat, and *random* the cost of skipping blind. Given two or more reports, *learned* is a
+logistic model of P(decisive) on the candidates' features and the re-plan index, each report scored by
+the model fitted on the others.
 """
 
 from __future__ import annotations
@@ -28,34 +30,87 @@ SIGNALS: dict[str, Any] = {
     "spread": lambda r: r["spread"],
     "spread_exec": lambda r: r["spread_exec"],
     "grip_spread": lambda r: r["grip_spread"],
+    "spread_mean": lambda r: r["spread_mean"],  # the K's mean pairwise distance, not their largest
+    "n_p50": lambda r: r["n_p50"],  # the median pairwise distance of all N draws (robust dispersion)
+    "n_p90": lambda r: r["n_p90"],
     "spread_rel": lambda r: r["spread_rel"],  # the spread over how far the candidates move
     "motion": lambda r: r["motion"],
+    "learned": lambda r: r["learned"],  # cross-fitted P(decisive) from LEARNED_FEATURES (>= 2 reports)
     "early": lambda r: r["replan"],
     "gripper_open": lambda r: -r["state"][3],
 }
 SHARES = (0.1, 0.2, 0.3, 0.4, 0.5)
+# What any robot's trigger could see (no task-specific state): the candidates and the re-plan's index.
+LEARNED_FEATURES = ("spread", "spread_exec", "grip_spread", "replan")
+
+
+def logistic(x: np.ndarray, y: np.ndarray, l2: float = 1e-2, iters: int = 50) -> np.ndarray:
+    """L2-regularised logistic regression by Newton's method; ``x`` standardised, a bias column added.
+    Returns the weights (bias last)."""
+    a = np.hstack([x, np.ones((len(x), 1))])
+    w = np.zeros(a.shape[1])
+    reg = l2 * len(x) * np.eye(a.shape[1])
+    reg[-1, -1] = 0.0
+    for _ in range(iters):
+        p = 1.0 / (1.0 + np.exp(-(a @ w)))
+        grad = a.T @ (p - y) + reg @ w
+        hess = (a * (p * (1 - p))[:, None]).T @ a + reg
+        step = np.linalg.solve(hess, grad)
+        w -= step
+        if np.abs(step).max() < 1e-8:
+            break
+    return w
+
+
+def cross_fit(rs: list[dict[str, Any]]) -> None:
+    """Each report's re-plans get ``learned``, P(decisive) from a logistic model fitted on the *other*
+    reports' re-plans (so no re-plan is scored by a model that saw it)."""
+    sources = sorted({r["source"] for r in rs})
+    if len(sources) < 2:
+        return
+    x = np.asarray([[r[f] for f in LEARNED_FEATURES] for r in rs], dtype=np.float64)
+    y = np.asarray([r["cost"] > 0 for r in rs], dtype=np.float64)
+    src = np.asarray([r["source"] for r in rs])
+    for s_ in sources:
+        train = src != s_
+        mu, sd = x[train].mean(axis=0), x[train].std(axis=0) + 1e-9
+        w = logistic((x[train] - mu) / sd, y[train])
+        score = ((x[~train] - mu) / sd) @ w[:-1] + w[-1]
+        for r, v in zip((r for r, t in zip(rs, train, strict=True) if not t), score, strict=True):
+            r["learned"] = float(v)
 
 
 def rows(reports: list[dict[str, Any]]) -> list[dict[str, Any]]:
     out = []
-    for rep in reports:
-        for ep in rep["episodes"]:
-            for r in ep["replans"]:
-                o = np.asarray(r["outcomes"], dtype=np.float64)
-                out.append({**r, "task": ep["task"], "cost": float(o.max() - o.mean())})
+    eps = [(j, e) for j, rep in enumerate(reports) for e in rep["episodes"]]
+    for i, (j, ep) in enumerate(eps):
+        for r in ep["replans"]:
+            o = np.asarray(r["outcomes"], dtype=np.float64)
+            out.append(
+                {**r, "task": ep["task"], "source": j, "episode": i, "cost": float(o.max() - o.mean())}
+            )
     return out
 
 
-def skip_table(rs: list[dict[str, Any]], order: np.ndarray, episodes: int) -> dict[str, dict[str, float]]:
-    """Skipping the first ``share`` of re-plans in ``order`` (lowest signal first)."""
+def skip_table(
+    rs: list[dict[str, Any]], order: np.ndarray, episodes: int, boot: int = 200, seed: int = 0
+) -> dict[str, dict[str, float]]:
+    """Skipping the first ``share`` of re-plans in ``order`` (lowest signal first). ``lost_se``: the
+    bootstrap SE over episodes (episodes resampled with replacement, the threshold kept where the full
+    sample put it)."""
     cost = np.asarray([r["cost"] for r in rs])
     decisive = cost > 0
+    ep_of = np.unique([r["episode"] for r in rs], return_inverse=True)[1]
+    n_ep = int(ep_of.max()) + 1  # the episodes that re-planned (all of them, in replan_value reports)
+    weight = np.random.default_rng(seed).multinomial(n_ep, [1.0 / n_ep] * n_ep, size=boot)[:, ep_of]
     table = {}
     for share in SHARES:
         m = int(round(share * len(rs)))
         skipped = order[:m]
+        lost = 100.0 * (weight[:, skipped] * cost[skipped]).sum(axis=1) / episodes
         table[f"{share:.1f}"] = {
             "lost_per_100_episodes": round(100.0 * float(cost[skipped].sum()) / episodes, 2),
+            "lost_se": round(float(lost.std()), 2),
             "decisive_skipped": round(float(decisive[skipped].mean()) if m else 0.0, 3),
         }
     return table
@@ -80,6 +135,40 @@ def analyse(rs: list[dict[str, Any]], episodes: int, seed: int = 0) -> dict[str,
     return out
 
 
+def plot(report: dict[str, Any], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    a = report["all"]
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    x = [100 * s for s in SHARES]
+    for name in [s for s in (*SIGNALS, "oracle", "random") if s in a]:
+        ys = [a[name][f"{s:.1f}"] for s in SHARES]
+        ax.errorbar(
+            x,
+            [y["lost_per_100_episodes"] for y in ys],
+            yerr=[y["lost_se"] for y in ys],
+            marker="o",
+            capsize=3,
+            label=name,
+            linestyle="--" if name in ("oracle", "random") else "-",
+        )
+    ax.set_xlabel("re-plans skipped (%), the lowest of each signal first")
+    ax.set_ylabel("expected episodes lost per 100")
+    ax.set_title(
+        f"What the adaptive trigger's signal costs: {a['episodes']} base episodes, {a['replans']} re-plans\n"
+        "(error bars: bootstrap SE over episodes; n = all re-plans at every point)",
+        fontsize=10,
+    )
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("reports", nargs="+")
@@ -88,6 +177,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         reports = [json.loads(Path(f).read_text()) for f in args.reports]
         rs = rows(reports)
+        cross_fit(rs)
     except (OSError, ValueError, KeyError, TypeError) as exc:
         print(f"trigger_features: cannot read the reports: {exc}", file=sys.stderr)
         return 2
@@ -110,6 +200,7 @@ def main(argv: list[str] | None = None) -> int:
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(report, indent=1) + "\n")
+    plot(report, Path(args.out).with_suffix(".png"))
     a = report["all"]
     print(f"{a['replans']} re-plans, {a['episodes']} episodes, decisive {a['decisive_share']}")
     names = [s for s in (*SIGNALS, "oracle", "random") if s in a]

@@ -37,8 +37,9 @@ def test_skipping_by_a_signal_that_skips_the_decisive_replans_costs_more_than_th
     assert out["decisive_share"] == 0.2
     assert out["lost_if_all_skipped_per_100"] == 80.0
     # The two lowest spreads are the two decisive re-plans: skipping 20% by spread loses 1.6 episodes of 2.
-    assert out["spread"]["0.2"] == {"lost_per_100_episodes": 80.0, "decisive_skipped": 1.0}
-    assert out["oracle"]["0.5"] == {"lost_per_100_episodes": 0.0, "decisive_skipped": 0.0}
+    assert out["spread"]["0.2"]["lost_per_100_episodes"] == 80.0
+    assert out["spread"]["0.2"]["decisive_skipped"] == 1.0 and out["spread"]["0.2"]["lost_se"] > 0
+    assert out["oracle"]["0.5"] == {"lost_per_100_episodes": 0.0, "lost_se": 0.0, "decisive_skipped": 0.0}
     # Skipping late re-plans first is not what "early" does: it skips replan 0 of both episodes first.
     assert out["early"]["0.2"]["lost_per_100_episodes"] == 40.0
     assert "spread_rel" not in out  # not recorded in this report
@@ -50,6 +51,7 @@ def test_the_cli_writes_a_report_and_refuses_an_unreadable_one(tmp_path, capsys)
     assert trigger_features.main([str(src), "--out", str(out)]) == 0
     rep = json.loads(out.read_text())
     assert set(rep["tasks"]) == {"t", "u"} and rep["all"]["replans"] == 10
+    assert out.with_suffix(".png").stat().st_size > 0
     bad = tmp_path / "bad.json"
     bad.write_text("{")
     assert trigger_features.main([str(bad), "--out", str(out)]) == 2
@@ -64,3 +66,32 @@ def test_the_features_measure_the_executed_part_and_the_gripper_alone():
     assert f["spread"] == round(np.sqrt(4.25), 4) and f["spread_exec"] == 0.5
     assert f["grip_spread"] == 0.5
     assert f["spread_rel"] == round(f["spread"] / f["motion"], 4) and f["motion"] > 0
+
+
+def test_the_learned_signal_is_scored_by_a_model_fitted_on_the_other_reports_only():
+    rng = np.random.default_rng(0)
+
+    def report(shift):
+        # Decisive re-plans are the early, low-spread ones: a signal no single feature ranks alone.
+        reps = []
+        for i in range(40):
+            decisive = i % 2 == 0
+            reps.append(_replan(i % 8 if decisive else 4 + i % 8, 3.0 + shift + rng.normal(),
+                                [True, False, False, False, False] if decisive else [True] * 5))  # fmt: skip
+        return {"episodes": [{"task": "t", "replans": reps}]}
+
+    rs = trigger_features.rows([report(0.0), report(0.5)])
+    trigger_features.cross_fit(rs)
+    assert all("learned" in r for r in rs)
+    decisive = np.array([r["cost"] > 0 for r in rs])
+    learned = np.array([r["learned"] for r in rs])
+    assert learned[decisive].mean() > learned[~decisive].mean()
+    one = trigger_features.rows([report(0.0)])
+    trigger_features.cross_fit(one)  # a single report has no other to fit on: no learned signal
+    assert not any("learned" in r for r in one)
+
+
+def test_logistic_recovers_a_separating_direction():
+    x = np.linspace(-2, 2, 200)[:, None]
+    w = trigger_features.logistic(np.hstack([x, np.zeros_like(x)]), (x[:, 0] > 0).astype(float))
+    assert w[0] > 1.0 and abs(w[1]) < 1e-6
