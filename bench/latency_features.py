@@ -15,8 +15,9 @@ together). The anytime tournament needs a world model that returns candidates on
 handles, the load test's latency model), which the embedded simulator world model does not: it is
 measured by ``bench/results/anytime_loadtest.json``, not here.
 
-Trigger sweeps: ``skip@X`` arms (the trigger at ``skip_spread`` X) and ``skip@tasks`` (each task at its
-own threshold from ``--skip-tasks``, a ``bench/skip_spread_tasks.py`` report chosen on another block).
+Trigger sweeps: ``skip@X`` arms (the trigger at ``skip_spread`` X), ``skip@tasks`` (each task at its
+own threshold from ``--skip-tasks``, a ``bench/skip_spread_tasks.py`` report chosen on another block) and
+``skip@model`` (the learned trigger of ``--skip-model`` at its fitted ``skip_score``).
 
 Writes ``bench/results/latency_features.json`` (``{"arms": {NAME: {"success", "se",
 "idle_s_per_replan", "episode_wall_s", "wm_calls_per_episode", "spec_hit_rate", "seam_jerk", ...,
@@ -55,17 +56,28 @@ FEATURES: dict[str, dict[str, Any]] = {
 # fps_spread.json (it skipped 50% of those re-plans, 6% of them informative), the threshold the -30% calls
 # target needs; skip_mid a point between the two, run after both were measured (not a held-out choice).
 SKIP_ALIASES: dict[str, str] = {"skip_p50": "skip@4.2", "skip_mid": "skip@3.2"}
+DEFAULT_SKIP_MODEL = str(REPO / "services" / "assets" / "trigger.json")
 
 
-def arms(names: list[str], skip_tasks: str = "") -> dict[str, tuple[bool, dict[str, Any]]]:
+def arms(
+    names: list[str], skip_tasks: str = "", skip_model: str = DEFAULT_SKIP_MODEL
+) -> dict[str, tuple[bool, dict[str, Any]]]:
     """The arms' (steering, session options); ``skip@tasks``: each task at its own threshold from
-    ``skip_tasks`` (a bench/skip_spread_tasks.py report; tasks it lacks never skip)."""
+    ``skip_tasks`` (a bench/skip_spread_tasks.py report; tasks it lacks never skip); ``skip@model``: the
+    learned trigger (``skip_model``, loaded by the server) at its fitted ``skip_score``."""
     table: dict[str, tuple[bool, dict[str, Any]]] = {"base": (False, {}), "steered": (True, {})}
     table.update({name: (True, opts) for name, opts in FEATURES.items()})
     table["all"] = (True, {k: v for opts in FEATURES.values() for k, v in opts.items()})
     for name in names:  # skip@X: the trigger at skip_spread X (a threshold sweep)
         head, at, value = SKIP_ALIASES.get(name, name).partition("@")
-        if name == "skip@tasks":
+        if name == "skip@model":
+            from services.orchestrator.trigger import TriggerModel
+
+            try:
+                table[name] = (True, {"skip_score": TriggerModel.load(skip_model).skip_score})
+            except ValueError as exc:
+                raise SystemExit(f"latency_features: --skip-model: {exc}") from None
+        elif name == "skip@tasks":
             if not skip_tasks:
                 raise SystemExit("latency_features: --arms skip@tasks needs --skip-tasks FILE")
             try:
@@ -83,7 +95,7 @@ def arms(names: list[str], skip_tasks: str = "") -> dict[str, tuple[bool, dict[s
                 raise SystemExit(f"latency_features: --arms {name!r}: skip@SPREAD, a number") from None
     unknown = [n for n in names if n not in table]
     if unknown:
-        known = [*sorted(table), *SKIP_ALIASES, "skip@SPREAD", "skip@tasks"]
+        known = [*sorted(table), *SKIP_ALIASES, "skip@SPREAD", "skip@tasks", "skip@model"]
         raise SystemExit(f"latency_features: --arms: unknown {unknown}; known: {known}")
     return {n: table[n] for n in names}
 
@@ -197,6 +209,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="bench/results/latency_features.json")
     p.add_argument("--skip-tasks", default="", help="per-task thresholds for the skip@tasks arm")
     p.add_argument(
+        "--skip-model", default=DEFAULT_SKIP_MODEL, help="the learned trigger of the skip@model arm"
+    )
+    p.add_argument(
         "--capacity",
         action="append",
         default=[],
@@ -233,14 +248,19 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 2
-    chosen = arms(args.arms, args.skip_tasks)
+    chosen = arms(args.arms, args.skip_tasks, args.skip_model)
 
     from services.common.settings import load_settings
     from services.demo import ServerProcess, remote_robots
     from services.experiments.latency_report import arm_summary
     from services.experiments.runner import RunSpec, jobs_for, run_jobs
 
-    settings = load_settings()
+    # The learned trigger is the server's (steering.skip_model); only a skip@model arm's sessions use it.
+    settings = load_settings(
+        overrides=[f"steering.skip_model={Path(args.skip_model).resolve()}"]
+        if "skip@model" in chosen
+        else None
+    )
     st = settings.steering
     hz = args.control_hz or settings.policy.control_hz
     out = Path(args.out)

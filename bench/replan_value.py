@@ -59,11 +59,13 @@ def features(
 ) -> dict[str, float]:
     """What a trigger can compute from the K candidates ``[K, H, D]`` (and the N ``samples`` they were
     kept from) before calling any model."""
-    from services.orchestrator.choice import fps_spread
     from services.orchestrator.selection import chunk_distances
+    from services.orchestrator.trigger import trigger_features
 
-    grip = cands[:, :execute, gripper_dim].mean(axis=1)
-    spread = fps_spread(cands, weights)
+    # The learned trigger's own features (services/orchestrator/trigger.py), so a model fitted on these
+    # reports sees in the server what it saw here.
+    core = trigger_features(cands, weights, execute, 0, (gripper_dim,))
+    spread = core["spread"]
     # How far the candidates move, in the spread's metric: a slow, fine motion's candidates can disagree
     # in proportion while their spread is small.
     motion = float(np.sqrt(np.sum((cands.mean(axis=0) * weights) ** 2)))
@@ -76,8 +78,8 @@ def features(
         "spread_mean": round(float(k_d.mean()), 4),
         **extra,
         "spread": round(spread, 4),
-        "spread_exec": round(fps_spread(cands[:, :execute], weights), 4),
-        "grip_spread": round(float(grip.max() - grip.min()), 4),
+        "spread_exec": round(core["spread_exec"], 4),
+        "grip_spread": round(core["grip_spread"], 4),
         "motion": round(motion, 4),
         "spread_rel": round(spread / max(motion, 1e-6), 4),
     }

@@ -24,6 +24,12 @@ from typing import Any
 
 import numpy as np
 
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # this checkout's services, whichever is installed
+
+from services.orchestrator.trigger import FEATURES as LEARNED_FEATURES  # noqa: E402
+from services.orchestrator.trigger import TriggerModel  # noqa: E402
+
 # Each signal: lower = more skippable. The spreads are what the candidates show; "early" is the re-plan's
 # index (skipping the first re-plans), "gripper_open" the proprio gripper opening (Meta-World state[3]).
 SIGNALS: dict[str, Any] = {
@@ -40,8 +46,8 @@ SIGNALS: dict[str, Any] = {
     "gripper_open": lambda r: -r["state"][3],
 }
 SHARES = (0.1, 0.2, 0.3, 0.4, 0.5)
-# What any robot's trigger could see (no task-specific state): the candidates and the re-plan's index.
-LEARNED_FEATURES = ("spread", "spread_exec", "grip_spread", "replan")
+# The learned signal sees what any robot's trigger could (no task-specific state): the candidates and
+# the re-plan's index, LEARNED_FEATURES, the server's own (services/orchestrator/trigger.py).
 
 
 def logistic(x: np.ndarray, y: np.ndarray, l2: float = 1e-2, iters: int = 50) -> np.ndarray:
@@ -60,6 +66,24 @@ def logistic(x: np.ndarray, y: np.ndarray, l2: float = 1e-2, iters: int = 50) ->
         if np.abs(step).max() < 1e-8:
             break
     return w
+
+
+def fit_model(rs: list[dict[str, Any]], share: float, sources: list[str]) -> TriggerModel:
+    """The trigger model on all of ``rs``; its ``skip_score`` the P(decisive) below which ``share`` of
+    these re-plans lie."""
+    x = np.asarray([[r[f] for f in LEARNED_FEATURES] for r in rs], dtype=np.float64)
+    y = np.asarray([r["cost"] > 0 for r in rs], dtype=np.float64)
+    mu, sd = x.mean(axis=0), x.std(axis=0) + 1e-9
+    w = logistic((x - mu) / sd, y)
+    p = 1.0 / (1.0 + np.exp(-(((x - mu) / sd) @ w[:-1] + w[-1])))
+    return TriggerModel(
+        mean=tuple(float(v) for v in mu),
+        scale=tuple(float(v) for v in sd),
+        weights=tuple(float(v) for v in w[:-1]),
+        bias=float(w[-1]),
+        skip_score=round(float(np.quantile(p, share)), 6),
+        fit={"sources": sources, "replans": len(rs), "share": share, "decisive_share": float(y.mean())},
+    )
 
 
 def cross_fit(rs: list[dict[str, Any]]) -> None:
@@ -173,7 +197,11 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("reports", nargs="+")
     p.add_argument("--out", default="bench/results/trigger_features.json")
+    p.add_argument("--fit-out", default="", help="also write the trigger model fitted on all the reports")
+    p.add_argument("--fit-share", type=float, default=0.35, help="the share of re-plans its threshold skips")
     args = p.parse_args(argv)
+    if not 0.0 < args.fit_share < 1.0:
+        p.error("--fit-share must lie in (0, 1)")
     try:
         reports = [json.loads(Path(f).read_text()) for f in args.reports]
         rs = rows(reports)
@@ -201,6 +229,11 @@ def main(argv: list[str] | None = None) -> int:
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(report, indent=1) + "\n")
     plot(report, Path(args.out).with_suffix(".png"))
+    if args.fit_out:
+        model = fit_model(rs, args.fit_share, args.reports).to_dict()
+        model["fit"]["command"] = report["command"]
+        Path(args.fit_out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.fit_out).write_text(json.dumps(model, indent=1) + "\n")
     a = report["all"]
     print(f"{a['replans']} re-plans, {a['episodes']} episodes, decisive {a['decisive_share']}")
     names = [s for s in (*SIGNALS, "oracle", "random") if s in a]

@@ -8,6 +8,7 @@ import os
 
 from services.common.net import port_taken, unprotected
 from services.common.settings import Settings
+from services.orchestrator.trigger import TriggerModel
 
 
 def serves_rest(mode: str) -> bool:
@@ -18,8 +19,14 @@ def serves_rest(mode: str) -> bool:
 
 def startup_problem(settings: Settings, mode: str) -> str | None:
     """What in ``settings`` keeps this process from starting, as the one line to print (None: nothing):
-    TLS half-configured or unreadable, a non-loopback port without a token (unless ``insecure``)."""
+    TLS half-configured or unreadable, a non-loopback port without a token (unless ``insecure``), a
+    trigger model (``steering.skip_model``) that does not load."""
     orch, http = settings.orchestrator, settings.http
+    if settings.steering.skip_model:
+        try:
+            TriggerModel.load(settings.steering.skip_model)
+        except ValueError as exc:
+            return str(exc)
     if bool(orch.tls_cert) != bool(orch.tls_key):
         missing = "orchestrator.tls_key" if orch.tls_cert else "orchestrator.tls_cert"
         return f"{missing}: TLS needs both tls_cert and tls_key"

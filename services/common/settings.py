@@ -53,6 +53,11 @@ class SteeringSettings(_Section):
     # skip_spread of its own gets its task's; other tasks get skip_spread. Chosen per task from steered
     # episodes by bench/skip_spread_tasks.py.
     skip_spread_tasks: dict[str, float] = Field(default_factory=dict)
+    # Learned trigger (services/orchestrator/trigger.py): a model of P(the re-plan is decisive) from the
+    # candidates and the re-plan's index (a JSON bench/trigger_features.py --fit-out writes); a session
+    # with skip_score > 0 skips when P < skip_score (the model's own fitted threshold is in its file).
+    skip_model: str = ""
+    skip_score: float = Field(0.0, ge=0, le=1)
     # Conservative switch: leave candidate 0 only for a winner with P(beats candidate 0) >= 0.5 + this.
     switch_delta: float = Field(0.0, ge=0, le=0.5)
     # Anytime tournament: at the world model's cut-off, vote among the candidates whose frames arrived

@@ -94,6 +94,9 @@ def resolve_options(
         seed = secrets.randbits(31)
     elif isinstance(seed, bool) or not isinstance(seed, int):
         raise InvalidArgument("options.seed", f"must be an integer, got {seed!r}")
+    skip_score = _number(req, "skip_score", s.skip_score, 0.0, 1.0)
+    if skip_score > 0 and not s.skip_model:
+        raise InvalidArgument("options.skip_score", "this server has no trigger model (steering.skip_model)")
     seam = req.get("seam", s.seam)
     if seam not in SEAM_MODES:
         raise InvalidArgument("options.seam", f"must be one of {', '.join(SEAM_MODES)}, got {seam!r}")
@@ -112,6 +115,7 @@ def resolve_options(
         seam=str(seam),
         seam_weight=_number(req, "seam_weight", s.seam_weight, 0.0, math.inf),
         speculate=bool(req.get("speculate", s.speculate)),
+        skip_score=skip_score,
     )
 
 

@@ -34,6 +34,7 @@ class SessionOptions:
     seam: str = _STEERING.seam
     seam_weight: float = _STEERING.seam_weight
     speculate: bool = _STEERING.speculate
+    skip_score: float = _STEERING.skip_score
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -51,6 +51,7 @@ from services.orchestrator.choice import conservative, fps_spread, in_k, seam_di
 from services.orchestrator.pacing import Pacer
 from services.orchestrator.selection import TournamentResult, dimension_weights, farthest_point_sample, rank
 from services.orchestrator.step import StepFailed, StepOptions, StepResult
+from services.orchestrator.trigger import trigger_features
 
 
 class _Stage:
@@ -79,6 +80,14 @@ class Steerer:
         # so a step admitted at the edge of its deadline still leaves the critic its time.
         self._critic_s = self._critic_dev_s = 0.0
         self._pacer = Pacer(self.options.pace_window)
+
+    @staticmethod
+    def _undecisive(obs: Observation, cands: np.ndarray, weights: np.ndarray, opt: StepOptions) -> bool:
+        """The learned trigger: its P(this re-plan decides the episode) is below the session's skip_score."""
+        if opt.trigger is None or opt.skip_score <= 0:
+            return False
+        feats = trigger_features(cands, weights, opt.execute_steps, obs.seq, opt.gripper_dims)
+        return opt.trigger.p_decisive(feats) < opt.skip_score
 
     async def step(
         self,
@@ -120,7 +129,9 @@ class Steerer:
         seams = seam_distances(cands, previous, weights) if opt.seam != "off" else None
         timings["fps"] = (self._clock() - t) * 1e3
         known: dict[str, Any] = dict(idx=idx, cands=cands, fps_spread=spread, seam_distances=seams)
-        if spread < opt.skip_spread:  # they barely differ: the tournament could only pick a near twin of 0
+        # They barely differ (the tournament could only pick a near twin of 0), or the choice is unlikely
+        # to matter: candidate 0 without the world model and critic.
+        if spread < opt.skip_spread or self._undecisive(obs, cands, weights, opt):
             return self._finish(t0, timings, cands[0], opt, 0, False, "", selection="skipped", **known)
 
         stage = _Stage()

@@ -14,6 +14,7 @@ import numpy as np
 from services.common.capabilities import FrameRef
 from services.common.settings import SteeringSettings
 from services.orchestrator.selection import TournamentResult
+from services.orchestrator.trigger import TriggerModel
 
 
 class StepFailed(RuntimeError):
@@ -50,6 +51,8 @@ class StepOptions:
     pace_window: int = _STEERING.pace_window
     # Issue 19 (services/common/settings.py says what each does): 0 / False / "off" is today's behaviour.
     skip_spread: float = _STEERING.skip_spread
+    skip_score: float = _STEERING.skip_score
+    trigger: TriggerModel | None = None  # from steering.skip_model, loaded once by from_settings
     switch_delta: float = _STEERING.switch_delta
     anytime: bool = _STEERING.anytime
     seam: str = _STEERING.seam
@@ -59,7 +62,8 @@ class StepOptions:
     def from_settings(cls, s: SteeringSettings) -> StepOptions:
         """Every field the steering section also has, from it (horizon is the policy's, not a step's)."""
         return cls(
-            **{f.name: getattr(s, f.name) for f in fields(cls) if f.name in SteeringSettings.model_fields}
+            **{f.name: getattr(s, f.name) for f in fields(cls) if f.name in SteeringSettings.model_fields},
+            trigger=TriggerModel.load(s.skip_model) if s.skip_model else None,
         )
 
     def with_(self, **changes: Any) -> StepOptions:

@@ -56,7 +56,8 @@ def explain(v: StepView) -> list[str]:
         spread = f" (spread {v.fps_spread:.4g})" if v.fps_spread is not None else ""
         return [
             f"The adaptive trigger skipped the world model and critic: the K={k} candidates agreed within "
-            f"the session's skip_spread{spread}, so candidate 0, the base draw, was executed. Not a fallback: "
+            f"the session's skip_spread{spread}, or the learned trigger (skip_score) judged the choice "
+            "unlikely to change the episode, so candidate 0, the base draw, was executed. Not a fallback: "
             "there was nothing worth choosing between."
         ]
     if v.chosen < 0 or v.chosen >= k or v.pairwise is None:

@@ -76,3 +76,15 @@ def test_a_taken_port_is_named():
         )
         assert taken_port(with_(http={"port": port}), "join") is None
     assert taken_port(with_(http={"port": 0}), "embedded") is None  # port 0: the OS picks
+
+
+def test_a_trigger_model_that_does_not_load_stops_the_server_before_any_model_loads(tmp_path):
+    s = settings()
+    bad = tmp_path / "trigger.json"
+    bad.write_text('{"features": ["spread"]}')
+    for path in (bad, tmp_path / "missing.json"):
+        st = s.steering.model_copy(update={"skip_model": str(path)})
+        problem = startup_problem(s.model_copy(update={"steering": st}), "embedded")
+        assert problem is not None and problem.startswith("steering.skip_model") and "\n" not in problem
+    committed = s.steering.model_copy(update={"skip_model": "services/assets/trigger.json"})
+    assert startup_problem(s.model_copy(update={"steering": committed}), "embedded") is None

@@ -60,6 +60,15 @@ def _report(path, capacity, skipped, points=None):
     return str(path)
 
 
+def test_the_learned_trigger_arm_asks_for_the_models_own_threshold(tmp_path):
+    got = latency_features.arms(["skip@model"])  # the committed model
+    assert 0 < got["skip@model"][1]["skip_score"] < 1 and got["skip@model"][0] is True
+    bad = tmp_path / "t.json"
+    bad.write_text("{}")
+    with pytest.raises(SystemExit, match="--skip-model"):
+        latency_features.arms(["skip@model"], skip_model=str(bad))
+
+
 def test_capacity_reads_both_reports(tmp_path):
     off, on = _report(tmp_path / "off.json", 4, 0), _report(tmp_path / "on.json", 5, 12)
     got = latency_features.capacities([f"paper-h100={off},{on}"])["paper-h100"]

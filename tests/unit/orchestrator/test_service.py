@@ -1,4 +1,5 @@
 import asyncio
+import json
 import math
 import time
 
@@ -304,3 +305,25 @@ def test_gripper_dims_past_the_policys_action_layout_fail_start_up():
         ValueError, match=r"steering\.gripper_dims: \[5\] out of range for the policy's action_dim 4"
     ):
         run(service(s=s).start())
+
+
+def test_a_learned_trigger_needs_the_servers_model_and_its_steps_carry_it(tmp_path):
+    from services.orchestrator.trigger import TriggerModel
+
+    with pytest.raises(InvalidArgument) as e:
+        service().resolve_options({"task": "push", "skip_score": 0.1})
+    assert e.value.field == "options.skip_score" and "steering.skip_model" in str(e.value)
+    path = tmp_path / "trigger.json"
+    m = TriggerModel((0.0,) * 4, (1.0,) * 4, (0.0, 0.0, 0.0, -1.0), 0.0, 0.2, {})
+    path.write_text(json.dumps(m.to_dict()))
+    s = settings()
+    svc = service(
+        s=s.model_copy(update={"steering": s.steering.model_copy(update={"skip_model": str(path)})})
+    )
+    o = svc.resolve_options({"task": "push", "skip_score": 0.1})
+    so = svc.step_options(o, 1.0, seq=3)
+    assert o.skip_score == 0.1 and so.skip_score == 0.1 and so.trigger == m
+    assert svc.resolve_options({"task": "push"}).skip_score == 0.0  # off unless asked (or set server-wide)
+    with pytest.raises(InvalidArgument) as e:
+        svc.resolve_options({"skip_score": 1.5})
+    assert e.value.field == "options.skip_score"

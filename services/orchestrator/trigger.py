@@ -1,0 +1,117 @@
+"""The learned adaptive trigger (issue 19): a logistic model of P(this re-plan is decisive) from what the
+step knows before any world-model call, the K candidates and the re-plan's index.
+
+A re-plan is decisive when the choice among its K candidates changes the episode's outcome
+(``bench/replan_value.py`` measures it by forcing each candidate; ``bench/trigger_features.py --fit-out``
+fits this model). The FPS spread alone ranks decisive re-plans well only up to a point: past ~30% of
+re-plans skipped it reaches the fine, slow motions (a grasp, a final push) whose candidates barely differ
+but decide the episode; the model weighs the spread of the executed part, the gripper's, and how far
+into the episode the re-plan is.
+
+numpy only: no ray, grpc, fastapi or torch (tests/unit/orchestrator/test_purity.py enforces it).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from services.orchestrator.choice import fps_spread
+
+FEATURES = ("spread", "spread_exec", "grip_spread", "replan")
+
+
+def trigger_features(
+    candidates: np.ndarray, weights: np.ndarray, execute_steps: int, seq: int, gripper_dims: Sequence[int]
+) -> dict[str, float]:
+    """``spread``: the K candidates' FPS spread over the whole chunk; ``spread_exec``: over the part the
+    robot executes; ``grip_spread``: the range over candidates of the mean gripper command while executed
+    (the first gripper dim; 0 without one); ``replan``: the step's seq, the re-plan's index in its episode."""
+    cands = np.asarray(candidates, dtype=np.float64)
+    e = max(1, min(int(execute_steps), cands.shape[1]))
+    grip = 0.0
+    if gripper_dims and len(cands):
+        g = cands[:, :e, gripper_dims[0]].mean(axis=1)
+        grip = float(g.max() - g.min())
+    return {
+        "spread": fps_spread(cands, weights),
+        "spread_exec": fps_spread(cands[:, :e], weights),
+        "grip_spread": grip,
+        "replan": float(seq),
+    }
+
+
+@dataclass(frozen=True)
+class TriggerModel:
+    """``P(decisive) = sigmoid(bias + sum_i weights_i (x_i - mean_i) / scale_i)`` over :data:`FEATURES`;
+    ``skip_score``: the P below which its fit skips (the share of re-plans it chose, in ``fit``)."""
+
+    mean: tuple[float, ...]
+    scale: tuple[float, ...]
+    weights: tuple[float, ...]
+    bias: float
+    skip_score: float
+    fit: Mapping[str, Any]
+
+    def p_decisive(self, features: Mapping[str, float]) -> float:
+        z = self.bias + sum(
+            w * (features[f] - m) / s
+            for f, m, s, w in zip(FEATURES, self.mean, self.scale, self.weights, strict=True)
+        )
+        return 1.0 / (1.0 + math.exp(-max(-50.0, min(50.0, z))))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "features": list(FEATURES),
+            "mean": list(self.mean),
+            "scale": list(self.scale),
+            "weights": list(self.weights),
+            "bias": self.bias,
+            "skip_score": self.skip_score,
+            "fit": dict(self.fit),
+        }
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> TriggerModel:
+        """Checked: the features must be :data:`FEATURES` in order, every number finite, scales > 0."""
+        if list(d.get("features", [])) != list(FEATURES):
+            raise ValueError(f"trigger model features must be {list(FEATURES)}, got {d.get('features')!r}")
+        vecs = {}
+        for name in ("mean", "scale", "weights"):
+            v = d.get(name)
+            if not isinstance(v, list) or len(v) != len(FEATURES):
+                raise ValueError(f"trigger model {name} must be a list of {len(FEATURES)} numbers")
+            vecs[name] = tuple(_finite(x, name) for x in v)
+        if min(vecs["scale"]) <= 0:
+            raise ValueError("trigger model scale must be > 0")
+        skip = _finite(d.get("skip_score"), "skip_score")
+        if not 0.0 <= skip <= 1.0:
+            raise ValueError(f"trigger model skip_score must be within [0, 1], got {skip}")
+        fit = d.get("fit", {})
+        return cls(
+            vecs["mean"],
+            vecs["scale"],
+            vecs["weights"],
+            _finite(d.get("bias"), "bias"),
+            skip,
+            dict(fit) if isinstance(fit, Mapping) else {},
+        )
+
+    @classmethod
+    def load(cls, path: str | Path) -> TriggerModel:
+        try:
+            return cls.from_dict(json.loads(Path(path).read_text()))
+        except (OSError, ValueError, TypeError, AttributeError) as exc:
+            raise ValueError(f"steering.skip_model {str(path)!r}: {exc}") from None
+
+
+def _finite(x: Any, name: str) -> float:
+    if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x):
+        raise ValueError(f"trigger model {name} must be finite numbers, got {x!r}")
+    return float(x)

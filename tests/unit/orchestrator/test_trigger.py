@@ -1,0 +1,78 @@
+"""The learned adaptive trigger: its features, its model file, and the steerer skipping by it."""
+
+import asyncio
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from services.common.types import Observation
+from services.orchestrator.steerer import Steerer, StepOptions
+from services.orchestrator.trigger import FEATURES, TriggerModel, trigger_features
+from tests.unit.orchestrator.fakes import CountingWorldModel, FixedPolicy
+from tests.unit.orchestrator.fakes import SigmoidCritic as Critic
+
+W = np.array([1.0, 1.0, 1.0, 0.5])
+
+
+def model(replan_weight=-2.0, skip_score=0.5):
+    """P(decisive) = sigmoid(replan_weight * (replan - 2)): early re-plans decisive, late ones not."""
+    return TriggerModel(
+        mean=(0.0, 0.0, 0.0, 2.0), scale=(1.0, 1.0, 1.0, 1.0), weights=(0.0, 0.0, 0.0, replan_weight),
+        bias=0.0, skip_score=skip_score, fit={"share": 0.5},
+    )  # fmt: skip
+
+
+def test_the_features_are_the_spreads_of_the_chunk_its_executed_part_and_the_gripper():
+    cands = np.zeros((3, 8, 4))
+    cands[1, 4:, 0] = 1.0  # differs after the executed part only
+    cands[2, :4, 3] = 0.5  # closes the gripper a little while executed
+    f = trigger_features(cands, W, execute_steps=4, seq=7, gripper_dims=(3,))
+    assert set(f) == set(FEATURES)
+    assert f["spread"] == pytest.approx(np.sqrt(4 + 4 * 0.25**2))
+    assert f["spread_exec"] == pytest.approx(0.5) and f["grip_spread"] == pytest.approx(0.5)
+    assert f["replan"] == 7.0
+    assert trigger_features(cands, W, 4, 0, ())["grip_spread"] == 0.0  # no gripper: no gripper term
+    assert trigger_features(cands, W, 99, 0, (3,))["spread_exec"] == f["spread"]  # executes it all
+
+
+def test_the_model_scores_round_trip_and_a_bad_file_is_refused_naming_the_setting(tmp_path):
+    m = model()
+    feats = {"spread": 1.0, "spread_exec": 1.0, "grip_spread": 0.0, "replan": 2.0}
+    assert m.p_decisive(feats) == pytest.approx(0.5)
+    assert m.p_decisive({**feats, "replan": 0.0}) > 0.98 > 0.02 > m.p_decisive({**feats, "replan": 4.0})
+    path = tmp_path / "trigger.json"
+    path.write_text(json.dumps(m.to_dict()))
+    assert TriggerModel.load(path) == m
+    good = m.to_dict()
+    for bad in (
+        {**good, "features": ["spread"]},
+        {**good, "weights": [0.0, 0.0, float("nan"), 1.0]},
+        {**good, "scale": [1.0, 0.0, 1.0, 1.0]},
+        {**good, "skip_score": 1.5},
+        {**good, "bias": "x"},
+    ):
+        path.write_text(json.dumps(bad))
+        with pytest.raises(ValueError, match="steering.skip_model"):
+            TriggerModel.load(path)
+    with pytest.raises(ValueError, match="steering.skip_model"):
+        TriggerModel.load(tmp_path / "missing.json")
+
+
+def test_the_steerer_skips_a_replan_the_model_calls_undecisive_and_steers_the_rest():
+    wm, critic = CountingWorldModel(), Critic()
+    st = Steerer(FixedPolicy([0.0, 0.5, -0.5]), wm, critic)
+    opts = StepOptions(num_samples=3, num_candidates=3, trigger=model(), skip_score=0.5)
+
+    def at(seq, o=opts):
+        obs = Observation(task="push", state=np.zeros((2, 39), np.float32), seq=seq)
+        return asyncio.run(st.step(obs, o))
+
+    late = at(4)  # P = sigmoid(-4) < 0.5
+    assert late.selection == "skipped" and late.chosen_index == 0 and not late.fallback
+    assert wm.calls == 0 and critic.calls == 0
+    early = at(0)  # P = sigmoid(4): steered, the largest value wins
+    assert early.selection == "" and wm.calls == 1 and early.candidates[early.chosen_index, 0, 0] == 0.5
+    assert at(4, dataclasses.replace(opts, skip_score=0.0)).selection == ""  # the session turned it off
+    assert at(4, dataclasses.replace(opts, trigger=None)).selection == ""  # no model: never skips
