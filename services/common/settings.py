@@ -260,6 +260,8 @@ class Settings(BaseSettings):
             )
         if v.num_candidates > v.num_samples:
             raise ValueError("steering.num_candidates must not exceed steering.num_samples")
+        if v.skip_score > 0 and not v.skip_model:
+            raise ValueError("steering.skip_score needs a trigger model: set steering.skip_model")
         return v
 
 

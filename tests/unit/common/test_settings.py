@@ -42,6 +42,8 @@ def test_per_task_trigger_thresholds_from_an_override():
         (["steering.nonsense=1"], "steering.nonsense"),
         (["steering.execute_steps=64"], "steering"),
         (["orchestrator.grpc_port=70000"], "orchestrator.grpc_port"),
+        (["steering.skip_score=0.1"], "steering.skip_model"),  # a learned trigger's threshold, no model
+        (["steering.skip_score=2"], "steering.skip_score"),
     ],
 )
 def test_bad_values_name_the_field(bad, field):
