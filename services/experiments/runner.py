@@ -121,6 +121,7 @@ _REMOTE_OPTIONS = (
     "seam",
     "seam_weight",
     "speculate",
+    "skip_score",
 )
 
 

@@ -50,3 +50,17 @@ def test_an_episode_summary_counts_speculation_hits_and_misses():
     )
     r = _summarise(Job("push-v3", 0, 1), "remote", ep)
     assert (r.spec_hits, r.spec_misses, r.speculation) == (1, 1, ["none", "hit", "miss"])
+
+
+def test_every_steering_option_a_session_can_ask_for_reaches_a_remote_robots_session():
+    # A remote arm whose option the runner dropped would silently run as plain steering.
+    from dataclasses import fields
+
+    from services.experiments.runner import _REMOTE_OPTIONS
+    from services.orchestrator.session_options import SESSION_OPTIONS
+    from services.orchestrator.step import StepOptions
+
+    askable = set(SESSION_OPTIONS) & {f.name for f in fields(StepOptions)}
+    # execute_steps: the robot executes the spec's own; debias: the server's setting in these runs.
+    assert askable - {"execute_steps", "debias"} <= set(_REMOTE_OPTIONS)
+    assert "skip_score" in _REMOTE_OPTIONS
