@@ -61,6 +61,7 @@ def test_every_steering_option_a_session_can_ask_for_reaches_a_remote_robots_ses
     from services.orchestrator.step import StepOptions
 
     askable = set(SESSION_OPTIONS) & {f.name for f in fields(StepOptions)}
-    # execute_steps: the robot executes the spec's own; debias: the server's setting in these runs.
-    assert askable - {"execute_steps", "debias"} <= set(_REMOTE_OPTIONS)
+    # steering and seed: the remote selector's own arguments; execute_steps: the robot executes the
+    # spec's own; debias: the server's setting in these runs.
+    assert askable - {"steering", "seed", "execute_steps", "debias"} <= set(_REMOTE_OPTIONS)
     assert "skip_score" in _REMOTE_OPTIONS
