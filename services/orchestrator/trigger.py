@@ -6,7 +6,8 @@ A re-plan is decisive when the choice among its K candidates changes the episode
 fits this model). The FPS spread alone ranks decisive re-plans well only up to a point: past ~30% of
 re-plans skipped it reaches the fine, slow motions (a grasp, a final push) whose candidates barely differ
 but decide the episode; the model weighs the spread of the executed part, the gripper's, and how far
-into the episode the re-plan is.
+into the episode the re-plan is. Fitted on base-policy labels it does not help in the loop
+(docs/steering.md says why): a team fits it on labels from their own steered episodes.
 
 numpy only: no ray, grpc, fastapi or torch (tests/unit/orchestrator/test_purity.py enforces it).
 """
