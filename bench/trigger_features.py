@@ -68,13 +68,22 @@ def logistic(x: np.ndarray, y: np.ndarray, l2: float = 1e-2, iters: int = 50) ->
     return w
 
 
+def _xy(rs: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray]:
+    x = np.asarray([[r[f] for f in LEARNED_FEATURES] for r in rs], dtype=np.float64)
+    return x, np.asarray([r["cost"] > 0 for r in rs], dtype=np.float64)
+
+
+def _fit(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Standardised logistic fit: (mean, scale, weights with the bias last)."""
+    mu, sd = x.mean(axis=0), x.std(axis=0) + 1e-9
+    return mu, sd, logistic((x - mu) / sd, y)
+
+
 def fit_model(rs: list[dict[str, Any]], share: float, sources: list[str]) -> TriggerModel:
     """The trigger model on all of ``rs``; its ``skip_score`` the P(decisive) below which ``share`` of
     these re-plans lie."""
-    x = np.asarray([[r[f] for f in LEARNED_FEATURES] for r in rs], dtype=np.float64)
-    y = np.asarray([r["cost"] > 0 for r in rs], dtype=np.float64)
-    mu, sd = x.mean(axis=0), x.std(axis=0) + 1e-9
-    w = logistic((x - mu) / sd, y)
+    x, y = _xy(rs)
+    mu, sd, w = _fit(x, y)
     p = 1.0 / (1.0 + np.exp(-(((x - mu) / sd) @ w[:-1] + w[-1])))
     return TriggerModel(
         mean=tuple(float(v) for v in mu),
@@ -92,13 +101,11 @@ def cross_fit(rs: list[dict[str, Any]]) -> None:
     sources = sorted({r["source"] for r in rs})
     if len(sources) < 2:
         return
-    x = np.asarray([[r[f] for f in LEARNED_FEATURES] for r in rs], dtype=np.float64)
-    y = np.asarray([r["cost"] > 0 for r in rs], dtype=np.float64)
+    x, y = _xy(rs)
     src = np.asarray([r["source"] for r in rs])
     for s_ in sources:
         train = src != s_
-        mu, sd = x[train].mean(axis=0), x[train].std(axis=0) + 1e-9
-        w = logistic((x[train] - mu) / sd, y[train])
+        mu, sd, w = _fit(x[train], y[train])
         score = ((x[~train] - mu) / sd) @ w[:-1] + w[-1]
         for r, v in zip((r for r, t in zip(rs, train, strict=True) if not t), score, strict=True):
             r["learned"] = float(v)

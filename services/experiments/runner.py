@@ -13,13 +13,15 @@ import os
 import sys
 import time
 from collections.abc import Iterable, Sequence
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
 
 from services.episodes.smoothness import seam_jerk
 from services.experiments.success import finite_or_none
+from services.orchestrator.session_options import SESSION_OPTIONS
+from services.orchestrator.step import StepOptions
 from services.sim.tasks import FRAME_STRIDE
 
 
@@ -110,18 +112,13 @@ class EpisodeResult:
 
 
 _W: dict[str, Any] = {}  # per worker process: built once by _init
-# The StepOptions a remote robot asks for as session options (the rest are the server's settings).
-_REMOTE_OPTIONS = (
-    "num_samples",
-    "num_candidates",
-    "deadline_s",
-    "skip_spread",
-    "switch_delta",
-    "anytime",
-    "seam",
-    "seam_weight",
-    "speculate",
-    "skip_score",
+# The StepOptions a remote robot asks for as session options (the rest are the server's settings), derived
+# so a new session option reaches remote arms: steering and seed are the remote selector's own arguments,
+# the robot executes the spec's execute_steps, and debias stays the server's setting in these runs.
+_REMOTE_OPTIONS = tuple(
+    n
+    for n in SESSION_OPTIONS
+    if n in {f.name for f in fields(StepOptions)} and n not in ("steering", "seed", "execute_steps", "debias")
 )
 
 
@@ -135,7 +132,6 @@ def _init(spec: RunSpec) -> None:
     os.environ.setdefault("OMP_NUM_THREADS", str(spec.torch_threads))
     import torch
 
-    from services.orchestrator.steerer import StepOptions
     from services.policy.factory import make_policy
 
     torch.set_num_threads(spec.torch_threads)

@@ -82,11 +82,13 @@ class Steerer:
         self._pacer = Pacer(self.options.pace_window)
 
     @staticmethod
-    def _undecisive(obs: Observation, cands: np.ndarray, weights: np.ndarray, opt: StepOptions) -> bool:
+    def _undecisive(
+        obs: Observation, cands: np.ndarray, weights: np.ndarray, spread: float, opt: StepOptions
+    ) -> bool:
         """The learned trigger: its P(this re-plan decides the episode) is below the session's skip_score."""
         if opt.trigger is None or opt.skip_score <= 0:
             return False
-        feats = trigger_features(cands, weights, opt.execute_steps, obs.seq, opt.gripper_dims)
+        feats = trigger_features(cands, weights, opt.execute_steps, obs.seq, opt.gripper_dims, spread)
         return opt.trigger.p_decisive(feats) < opt.skip_score
 
     async def step(
@@ -131,7 +133,7 @@ class Steerer:
         known: dict[str, Any] = dict(idx=idx, cands=cands, fps_spread=spread, seam_distances=seams)
         # They barely differ (the tournament could only pick a near twin of 0), or the choice is unlikely
         # to matter: candidate 0 without the world model and critic.
-        if spread < opt.skip_spread or self._undecisive(obs, cands, weights, opt):
+        if spread < opt.skip_spread or self._undecisive(obs, cands, weights, spread, opt):
             return self._finish(t0, timings, cands[0], opt, 0, False, "", selection="skipped", **known)
 
         stage = _Stage()

@@ -29,11 +29,17 @@ FEATURES = ("spread", "spread_exec", "grip_spread", "replan")
 
 
 def trigger_features(
-    candidates: np.ndarray, weights: np.ndarray, execute_steps: int, seq: int, gripper_dims: Sequence[int]
+    candidates: np.ndarray,
+    weights: np.ndarray,
+    execute_steps: int,
+    seq: int,
+    gripper_dims: Sequence[int],
+    spread: float | None = None,
 ) -> dict[str, float]:
     """``spread``: the K candidates' FPS spread over the whole chunk; ``spread_exec``: over the part the
     robot executes; ``grip_spread``: the range over candidates of the mean gripper command while executed
-    (the first gripper dim; 0 without one); ``replan``: the step's seq, the re-plan's index in its episode."""
+    (the first gripper dim; 0 without one); ``replan``: the step's seq, the re-plan's index in its episode.
+    ``spread``: the chunk's spread when the caller has it already (the steerer does)."""
     cands = np.asarray(candidates, dtype=np.float64)
     e = max(1, min(int(execute_steps), cands.shape[1]))
     grip = 0.0
@@ -41,7 +47,7 @@ def trigger_features(
         g = cands[:, :e, gripper_dims[0]].mean(axis=1)
         grip = float(g.max() - g.min())
     return {
-        "spread": fps_spread(cands, weights),
+        "spread": fps_spread(cands, weights) if spread is None else float(spread),
         "spread_exec": fps_spread(cands[:, :e], weights),
         "grip_spread": grip,
         "replan": float(seq),
