@@ -13,7 +13,7 @@ import os
 import sys
 import time
 from collections.abc import Iterable, Sequence
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -112,13 +112,11 @@ class EpisodeResult:
 
 
 _W: dict[str, Any] = {}  # per worker process: built once by _init
-# The StepOptions a remote robot asks for as session options (the rest are the server's settings), derived
-# so a new session option reaches remote arms: steering and seed are the remote selector's own arguments,
-# the robot executes the spec's execute_steps, and debias stays the server's setting in these runs.
+# The options a remote robot asks for as session options (the rest are the server's settings), derived so
+# a new session option reaches remote arms: task, steering and seed are the remote selector's own
+# arguments, the robot executes the spec's execute_steps, and debias stays the server's setting here.
 _REMOTE_OPTIONS = tuple(
-    n
-    for n in SESSION_OPTIONS
-    if n in {f.name for f in fields(StepOptions)} and n not in ("steering", "seed", "execute_steps", "debias")
+    n for n in SESSION_OPTIONS if n not in ("task", "steering", "seed", "execute_steps", "debias")
 )
 
 

@@ -65,3 +65,4 @@ def test_every_steering_option_a_session_can_ask_for_reaches_a_remote_robots_ses
     # spec's own; debias: the server's setting in these runs.
     assert askable - {"steering", "seed", "execute_steps", "debias"} <= set(_REMOTE_OPTIONS)
     assert "skip_score" in _REMOTE_OPTIONS
+    assert "speculate" in _REMOTE_OPTIONS  # a session option the steerer does not see (the pipeline does)
