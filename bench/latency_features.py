@@ -17,7 +17,9 @@ measured by ``bench/results/anytime_loadtest.json``, not here.
 
 Trigger sweeps: ``skip@X`` arms (the trigger at ``skip_spread`` X), ``skip@tasks`` (each task at its
 own threshold from ``--skip-tasks``, a ``bench/skip_spread_tasks.py`` report chosen on another block) and
-``skip@model`` (the learned trigger of ``--skip-model`` at its fitted ``skip_score``).
+``skip@model`` (the learned trigger of ``--skip-model`` at its fitted ``skip_score``); ``skip@vetted``
+(``skip_vetted``: the re-plan after each tournament carries its winner on). ``+carry`` after a skip arm
+adds ``skip_carry`` (a skipped step takes the candidate continuing the previous chunk).
 
 Writes ``bench/results/latency_features.json`` (``{"arms": {NAME: {"success", "se",
 "idle_s_per_replan", "episode_wall_s", "wm_calls_per_episode", "spec_hit_rate", "seam_jerk", ...,
@@ -68,7 +70,8 @@ def arms(
     table: dict[str, tuple[bool, dict[str, Any]]] = {"base": (False, {}), "steered": (True, {})}
     table.update({name: (True, opts) for name, opts in FEATURES.items()})
     table["all"] = (True, {k: v for opts in FEATURES.values() for k, v in opts.items()})
-    for name in names:  # skip@X: the trigger at skip_spread X (a threshold sweep)
+    for full in names:  # skip@X: the trigger at skip_spread X (a threshold sweep); +carry: skip_carry
+        name, plus, extra = full.partition("+")
         head, at, value = SKIP_ALIASES.get(name, name).partition("@")
         if name == "skip@model":
             from services.orchestrator.trigger import TriggerModel
@@ -88,14 +91,19 @@ def arms(
                     f"with `thresholds` ({type(exc).__name__})"
                 ) from None
             table[name] = (True, {"skip_spread_tasks": {str(t): float(x) for t, x in thresholds.items()}})
+        elif name == "skip@vetted":
+            table[name] = (True, {"skip_vetted": True})
         elif head == "skip" and at:
             try:
                 table[name] = (True, {"skip_spread": float(value)})
             except ValueError:
                 raise SystemExit(f"latency_features: --arms {name!r}: skip@SPREAD, a number") from None
+        if plus and name in table and head == "skip" and extra == "carry":
+            steering, opts = table[name]
+            table[full] = (steering, {**opts, "skip_carry": True})
     unknown = [n for n in names if n not in table]
     if unknown:
-        known = [*sorted(table), *SKIP_ALIASES, "skip@SPREAD", "skip@tasks", "skip@model"]
+        known = [*sorted(table), *SKIP_ALIASES, "skip@SPREAD", "skip@tasks", "skip@model", "skip@vetted", "SKIP+carry"]
         raise SystemExit(f"latency_features: --arms: unknown {unknown}; known: {known}")
     return {n: table[n] for n in names}
 

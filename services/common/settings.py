@@ -58,6 +58,14 @@ class SteeringSettings(_Section):
     # with skip_score > 0 skips when P < skip_score (the model's own fitted threshold is in its file).
     skip_model: str = ""
     skip_score: float = Field(0.0, ge=0, le=1)
+    # A skipped step carries the previous step's verdict: of the K candidates, the one nearest (seam
+    # distance) the previous chunk's unexecuted tail, which the last tournament judged to its horizon,
+    # instead of candidate 0. Without a tail (first step, another replica) candidate 0 as before.
+    skip_carry: bool = False
+    # Skip (and carry on) the re-plan right after a tournament: the tournament judged its winner's frame at
+    # the horizon, past the part the robot executes, so the next re-plan only re-samples that plan from
+    # the real observation. Tournaments then alternate with carried steps (half the model calls).
+    skip_vetted: bool = False
     # Conservative switch: leave candidate 0 only for a winner with P(beats candidate 0) >= 0.5 + this.
     switch_delta: float = Field(0.0, ge=0, le=0.5)
     # Anytime tournament: at the world model's cut-off, vote among the candidates whose frames arrived

@@ -18,6 +18,8 @@ from services.orchestrator.choice import SEAM_MODES
 # The steering settings an arm may set for itself (the rest are the run's, from the settings).
 ARM_OPTIONS = (
     "skip_spread",
+    "skip_carry",
+    "skip_vetted",
     "switch_delta",
     "anytime",
     "seam",

@@ -149,6 +149,8 @@ def evaluate(
         "gripper_weight": st.gripper_weight,
         "debias": st.debias,
         "skip_spread": st.skip_spread,
+        "skip_carry": st.skip_carry,
+        "skip_vetted": st.skip_vetted,
         "switch_delta": st.switch_delta,
         "anytime": st.anytime,
         "seam": st.seam,

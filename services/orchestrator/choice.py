@@ -42,6 +42,13 @@ def seam_distances(candidates: np.ndarray, tail: np.ndarray | None, weights: np.
     return np.sqrt(np.mean(diff * diff, axis=(1, 2)))
 
 
+def carried(candidates: np.ndarray, tail: np.ndarray | None, weights: np.ndarray) -> int:
+    """The candidate that continues the previous chunk (the smallest seam distance to its unexecuted
+    ``tail``; the lowest index on ties): a skipped step's pick under ``skip_carry``. 0 without a tail."""
+    distances = seam_distances(candidates, tail, weights)
+    return 0 if distances is None else int(np.argmin(distances))
+
+
 def seam_winner(result: TournamentResult, distances: np.ndarray | None, mode: str, weight: float) -> int:
     """The winner with the seam term: ``tiebreak``: most votes, then the smallest seam distance, then the
     tournament's own tie-breaks (margin, lowest index); ``weight``: the largest ``votes - weight x

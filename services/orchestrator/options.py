@@ -70,7 +70,7 @@ def resolve_options(
         raise InvalidArgument(
             "options.task", f"is {len(task)} characters, over the limit of {MAX_TASK_CHARS}"
         )
-    for name in ("steering", "debias", "anytime", "speculate"):
+    for name in ("steering", "debias", "anytime", "speculate", "skip_carry", "skip_vetted"):
         if name in req and not isinstance(req[name], bool):
             raise InvalidArgument(f"options.{name}", f"must be a boolean, got {req[name]!r}")
     n_req, k_req = _positive_int(req, "num_samples"), _positive_int(req, "num_candidates")
@@ -116,6 +116,8 @@ def resolve_options(
         seam_weight=_number(req, "seam_weight", s.seam_weight, 0.0, math.inf),
         speculate=bool(req.get("speculate", s.speculate)),
         skip_score=skip_score,
+        skip_carry=bool(req.get("skip_carry", s.skip_carry)),
+        skip_vetted=bool(req.get("skip_vetted", s.skip_vetted)),
     )
 
 

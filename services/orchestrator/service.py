@@ -275,8 +275,8 @@ class SteeringService:
             raise self._store_down(exc) from None
         if updated is None:
             raise SessionNotFound(f"session {session_id[:64]!r} ended or expired during the step")
-        if opts.seam != "off":
-            self.tails.put(session_id, obs.seq, result.actions, result.execute_steps)
+        if opts.uses_tail:
+            self.tails.put(session_id, obs.seq, result.actions, result.execute_steps, result.judged)
         reply = StepReply(
             session_id=session_id,
             seq=obs.seq,
@@ -293,7 +293,7 @@ class SteeringService:
         obs_metrics.observe_step(reply, debias=opts.debias, indexed_critic=self._indexed_critic)
         if speculating and not self.draining:
             nxt = self.step_options(opts, opts.deadline_s, obs.seq + 1).with_(pace=False)
-            tail = result.actions[result.execute_steps :] if opts.seam != "off" else None
+            tail = result.actions[result.execute_steps :] if opts.uses_tail else None
             await self.pipeline.start(session_id, obs, result, nxt, tail, self._reads_images)
         return reply
 
@@ -317,12 +317,13 @@ class SteeringService:
             if b <= self.steering_defaults.deadline_margin_s:
                 raise DeadlineExceeded("the step's deadline passed while it waited for a planning slot")
             try:
-                previous = self.tails.get(session_id, obs.seq) if opts.seam != "off" else None
+                previous = self.tails.get(session_id, obs.seq) if opts.uses_tail else None
                 result = await self.steerer.step(
                     obs,
                     self.step_options(opts, b, obs.seq),
                     interrupt=self.steps.interrupt(),
                     previous=previous,
+                    vetted=self.tails.vetted(session_id, obs.seq),
                 )
             except StepFailed as exc:
                 if exc.kind == "deadline":

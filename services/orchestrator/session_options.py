@@ -35,6 +35,13 @@ class SessionOptions:
     seam_weight: float = _STEERING.seam_weight
     speculate: bool = _STEERING.speculate
     skip_score: float = _STEERING.skip_score
+    skip_carry: bool = _STEERING.skip_carry
+    skip_vetted: bool = _STEERING.skip_vetted
+
+    @property
+    def uses_tail(self) -> bool:
+        """Its steps need the previous chunk's unexecuted tail (seam term, carried skips)."""
+        return self.seam != "off" or self.skip_carry or self.skip_vetted
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

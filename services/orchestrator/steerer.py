@@ -47,7 +47,14 @@ from services.common.deadlines import WouldMissDeadline
 from services.common.types import Observation
 from services.orchestrator.anytime import arrivals
 from services.orchestrator.bounded import Interrupted, bounded, check_frames
-from services.orchestrator.choice import conservative, fps_spread, in_k, seam_distances, seam_winner
+from services.orchestrator.choice import (
+    carried,
+    conservative,
+    fps_spread,
+    in_k,
+    seam_distances,
+    seam_winner,
+)
 from services.orchestrator.pacing import Pacer
 from services.orchestrator.selection import TournamentResult, dimension_weights, farthest_point_sample, rank
 from services.orchestrator.step import StepFailed, StepOptions, StepResult
@@ -98,11 +105,13 @@ class Steerer:
         *,
         interrupt: asyncio.Event | None = None,
         previous: np.ndarray | None = None,
+        vetted: bool = False,
     ) -> StepResult:
         """Plan one observation. ``interrupt`` set (a server shutting down): a step that has its base
         sample answers with it at once (fallback ``draining``); one still waiting for the policy fails
         (``StepFailed("draining")``). ``previous``: the previous chunk's actions the robot has not
-        executed (``[L, D]``), for seam-aware selection; None: no seam term this step."""
+        executed (``[L, D]``), for seam-aware selection and carried skips; None: no seam term this step.
+        ``vetted``: a tournament chose that previous chunk (``skip_vetted`` skips this step then)."""
         opt = options or self.options
         t0 = self._clock()
         deadline = t0 + opt.deadline_s - opt.deadline_margin_s
@@ -131,10 +140,13 @@ class Steerer:
         seams = seam_distances(cands, previous, weights) if opt.seam != "off" else None
         timings["fps"] = (self._clock() - t) * 1e3
         known: dict[str, Any] = dict(idx=idx, cands=cands, fps_spread=spread, seam_distances=seams)
-        # They barely differ (the tournament could only pick a near twin of 0), or the choice is unlikely
-        # to matter: candidate 0 without the world model and critic.
-        if spread < opt.skip_spread or self._undecisive(obs, cands, weights, spread, opt):
-            return self._finish(t0, timings, cands[0], opt, 0, False, "", selection="skipped", **known)
+        # They barely differ (the tournament could only pick a near twin of 0), the choice is unlikely to
+        # matter, or the last tournament already judged this stretch: no world model and critic; candidate
+        # 0, or the one continuing the previous chunk.
+        after_verdict = opt.skip_vetted and vetted and previous is not None
+        if after_verdict or spread < opt.skip_spread or self._undecisive(obs, cands, weights, spread, opt):
+            pick = carried(cands, previous, weights) if opt.skip_carry or after_verdict else 0
+            return self._finish(t0, timings, cands[pick], opt, pick, False, "", selection="skipped", **known)
 
         stage = _Stage()
         try:

@@ -54,11 +54,16 @@ def explain(v: StepView) -> list[str]:
         return out
     if v.selection == "skipped":
         spread = f" (spread {v.fps_spread:.4g})" if v.fps_spread is not None else ""
+        pick = (
+            "candidate 0, the base draw, was executed"
+            if v.chosen == 0
+            else f"candidate {v.chosen}, the one continuing the previous chunk, was carried on and executed"
+        )
         return [
             f"The adaptive trigger skipped the world model and critic: the K={k} candidates agreed within "
-            f"the session's skip_spread{spread}, or the learned trigger (skip_score) judged the choice "
-            "unlikely to change the episode, so candidate 0, the base draw, was executed. Not a fallback: "
-            "there was nothing worth choosing between."
+            f"the session's skip_spread{spread}, the learned trigger (skip_score) judged the choice "
+            "unlikely to change the episode, or the previous step's tournament had already judged this "
+            f"stretch (skip_vetted), so {pick}. Not a fallback: there was nothing worth choosing between."
         ]
     if v.chosen < 0 or v.chosen >= k or v.pairwise is None:
         return [

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from services.orchestrator.choice import (
+    carried,
     conservative,
     fps_spread,
     in_k,
@@ -70,3 +71,10 @@ def test_a_partial_tournament_is_put_back_in_the_k_candidates_places():
     assert full.pairwise[2, 0] == pytest.approx(0.8) and np.isnan(full.pairwise[1, 0])
     # a NaN candidate never wins the seam rule either
     assert seam_winner(full, np.array([1.0, 0.0, 1.0, 1.0, 0.0]), "weight", 100.0) in (0, 2, 3)
+
+
+def test_a_carried_step_continues_the_previous_chunk():
+    c = constant_chunks([0.0, 0.5, 0.21, 0.19])
+    assert carried(c, np.full((3, 4), 0.2), W) == 2  # nearest the tail; the lowest index of equals
+    assert carried(c, np.full((3, 4), 0.6), W) == 1
+    assert carried(c, None, W) == 0 and carried(c, np.zeros((0, 4)), W) == 0  # no tail: candidate 0

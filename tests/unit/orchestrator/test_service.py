@@ -254,6 +254,8 @@ def test_issue_19_options_are_session_options_with_the_servers_defaults():
         ({"skip_spread": math.inf}, "options.skip_spread"),
         ({"switch_delta": 0.6}, "options.switch_delta"),
         ({"anytime": 1}, "options.anytime"),
+        ({"skip_carry": "yes"}, "options.skip_carry"),
+        ({"skip_vetted": 1}, "options.skip_vetted"),
         ({"seam": "smooth"}, "options.seam"),
         ({"seam_weight": "a"}, "options.seam_weight"),
     ]:
@@ -292,6 +294,38 @@ def test_seam_aware_sessions_measure_each_step_against_the_previous_chunks_tail(
         plain = (await svc.open_session({"task": "push"}, "robot")).session_id
         await svc.step(plain, observation(0))
         assert (await svc.step(plain, observation(1))).result.seam_distances is None  # seam off
+
+    run(main())
+
+
+def test_carrying_sessions_keep_the_previous_tail_for_their_skipped_steps():
+    async def main():
+        svc = service()
+        opts = {"task": "push", "skip_spread": 1e9, "skip_carry": True}
+        sid = (await svc.open_session(opts, "robot")).session_id
+        first = await svc.step(sid, observation(0))
+        assert first.result.selection == "skipped" and first.result.chosen_index == 0  # no tail yet
+        second = await svc.step(sid, observation(1))
+        tail = first.result.actions[first.result.execute_steps :]
+        d = np.mean(((second.result.candidates[:, : len(tail)] - tail) * [1, 1, 1, 0.5]) ** 2, axis=(1, 2))
+        assert second.result.selection == "skipped" and second.result.chosen_index == int(np.argmin(d))
+        assert svc.resolve_options({"task": "push"}).skip_carry is False  # off unless asked
+
+    run(main())
+
+
+def test_skip_vetted_sessions_alternate_tournaments_and_carried_steps():
+    async def main():
+        svc = service()
+        sid = (await svc.open_session({"task": "push", "skip_vetted": True}, "robot")).session_id
+        picks = [(await svc.step(sid, observation(i))).result for i in range(4)]
+        assert [r.selection for r in picks] == ["", "skipped", "", "skipped"]
+        tail = picks[0].actions[picks[0].execute_steps :]
+        d = np.mean(((picks[1].candidates[:, : len(tail)] - tail) * [1, 1, 1, 0.5]) ** 2, axis=(1, 2))
+        assert picks[1].chosen_index == int(np.argmin(d))
+        after_gap = await svc.step(sid, observation(6))  # observation 5 never came: no verdict to carry on
+        assert after_gap.result.selection == ""
+        assert svc.resolve_options({"task": "push"}).skip_vetted is False
 
     run(main())
 

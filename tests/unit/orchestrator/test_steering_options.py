@@ -44,6 +44,42 @@ def test_candidates_that_agree_skip_the_models_and_return_candidate_0():
     assert res.selection == "" and wm.calls == 2
 
 
+def test_a_carried_skip_takes_the_candidate_nearest_the_previous_tail():
+    wm, critic = CountingWorldModel(), Critic()
+    st = Steerer(FixedPolicy([0.0, 0.5, -0.5, 0.3]), wm, critic)
+    tail = np.full((3, D), 0.45)
+    res = step(st, previous=tail, num_samples=4, num_candidates=4, skip_spread=99.0, skip_carry=True)
+    assert res.selection == "skipped" and not res.fallback and wm.calls == 0 and critic.calls == 0
+    assert value(res) == pytest.approx(0.5)  # not candidate 0 (0.0): the one continuing the tail
+    np.testing.assert_array_equal(res.actions, res.candidates[res.chosen_index])
+    # without a tail, or without skip_carry, candidate 0 as before
+    assert step(st, num_samples=4, num_candidates=4, skip_spread=99.0, skip_carry=True).chosen_index == 0
+    assert step(st, previous=tail, num_samples=4, num_candidates=4, skip_spread=99.0).chosen_index == 0
+    # a step that is not skipped ignores skip_carry: the tournament picks (the largest value)
+    res = step(st, previous=np.full((3, D), -0.5), num_samples=4, num_candidates=4, skip_carry=True)
+    assert res.selection == "" and value(res) == pytest.approx(0.5) and wm.calls == 1
+
+
+def test_the_re_plan_after_a_tournament_carries_its_winner_on_under_skip_vetted():
+    wm, critic = CountingWorldModel(), Critic()
+    st = Steerer(FixedPolicy([0.0, 0.5, -0.5, 0.3]), wm, critic)
+    tail = np.full((3, D), 0.28)
+
+    res = asyncio.run(
+        st.step(
+            OBS, StepOptions(num_samples=4, num_candidates=4, skip_vetted=True), previous=tail, vetted=True
+        )
+    )
+    assert res.selection == "skipped" and not res.judged and wm.calls == 0 and critic.calls == 0
+    assert value(res) == pytest.approx(0.3)  # the candidate continuing the judged chunk, not candidate 0
+    # after a chunk no tournament chose, or without its tail, or with the option off: a tournament
+    for kw in (dict(previous=tail, vetted=False), dict(previous=None, vetted=True)):
+        res = asyncio.run(st.step(OBS, StepOptions(num_samples=4, num_candidates=4, skip_vetted=True), **kw))
+        assert res.selection == "" and res.judged
+    res = asyncio.run(st.step(OBS, StepOptions(num_samples=4, num_candidates=4), previous=tail, vetted=True))
+    assert res.selection == "" and res.judged and wm.calls == 3
+
+
 def test_diverse_candidates_are_steered_and_their_spread_reported():
     st = Steerer(FixedPolicy([0.0, 0.5, -0.5]), CountingWorldModel(), Critic())
     res = step(st, num_samples=3, num_candidates=3, skip_spread=0.01)

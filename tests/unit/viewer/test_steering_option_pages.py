@@ -24,7 +24,7 @@ from tests.unit.orchestrator.fakes import (
 )
 
 
-def _session(rec, values, delays, opts):
+def _session(rec, values, delays, opts, steps=1):
     svc = SteeringService(
         Steerer(FixedPolicy(values), SlowForSomeWorldModel(delays), SigmoidCritic()),
         MemorySessionStore(60),
@@ -45,7 +45,8 @@ def _session(rec, values, delays, opts):
                 "bot",
             )
         ).session_id
-        await svc.step(sid, observation(0))
+        for seq in range(steps):
+            await svc.step(sid, observation(seq))
         await svc.end_session(sid, "success")
 
     asyncio.run(main())
@@ -58,6 +59,7 @@ def client(tmp_path_factory):
     _session(rec, [0.0, 0.001, 0.002], [0.0] * 3, {"skip_spread": 1.0})  # episode 0: skipped
     _session(rec, [0.0, 0.9, 0.5], [0.0, 30.0, 0.0], {"anytime": True})  # 1: position 1 never arrives
     _session(rec, [0.0, 0.02, -0.9], [0.0] * 3, {"switch_delta": 0.2})  # 2: the winner is not clear enough
+    _session(rec, [0.0, 0.9, 0.5], [0.0] * 3, {"skip_vetted": True}, steps=2)  # 3: step 1 carries 0.9 on
     assert rec.drain(10)
     with TestClient(build_app(root)) as c:
         yield c
@@ -82,3 +84,8 @@ def test_skipped_partial_and_kept_steps_say_so(client):
     assert _status(partial) == "chose 2 of the 2 that arrived (partial)" and "only 2 of the 3" in partial
     assert _status(kept) == "kept candidate 0 (conservative switch)" and "conservative switch kept" in kept
     assert "Warning" not in partial + kept + skipped
+    carried = client.get("/viewer/episodes/3/steps/1").text
+    assert (
+        _status(carried).startswith("skipped") and "continuing the previous chunk, was carried on" in carried
+    )
+    assert "skip_vetted" in carried and "Not a fallback" in carried
