@@ -19,7 +19,8 @@ Trigger sweeps: ``skip@X`` arms (the trigger at ``skip_spread`` X), ``skip@tasks
 own threshold from ``--skip-tasks``, a ``bench/skip_spread_tasks.py`` report chosen on another block) and
 ``skip@model`` (the learned trigger of ``--skip-model`` at its fitted ``skip_score``); ``skip@vetted``
 (``skip_vetted``: the re-plan after each tournament carries its winner on). ``+carry`` after a skip arm
-adds ``skip_carry`` (a skipped step takes the candidate continuing the previous chunk).
+adds ``skip_carry`` (a skipped step takes the candidate continuing the previous chunk); ``+kM`` adds
+``trigger_k`` M (what the trigger flags runs a tournament among FPS's first M candidates instead).
 
 Writes ``bench/results/latency_features.json`` (``{"arms": {NAME: {"success", "se",
 "idle_s_per_replan", "episode_wall_s", "wm_calls_per_episode", "spec_hit_rate", "seam_jerk", ...,
@@ -71,7 +72,7 @@ def arms(
     table.update({name: (True, opts) for name, opts in FEATURES.items()})
     table["all"] = (True, {k: v for opts in FEATURES.values() for k, v in opts.items()})
     for full in names:  # skip@X: the trigger at skip_spread X (a threshold sweep); +carry: skip_carry
-        name, plus, extra = full.partition("+")
+        name, *extras = full.split("+")
         head, at, value = SKIP_ALIASES.get(name, name).partition("@")
         if name == "skip@model":
             from services.orchestrator.trigger import TriggerModel
@@ -98,12 +99,27 @@ def arms(
                 table[name] = (True, {"skip_spread": float(value)})
             except ValueError:
                 raise SystemExit(f"latency_features: --arms {name!r}: skip@SPREAD, a number") from None
-        if plus and name in table and head == "skip" and extra == "carry":
+        if extras and name in table and head == "skip":
             steering, opts = table[name]
-            table[full] = (steering, {**opts, "skip_carry": True})
+            more = {"skip_carry": True} if "carry" in extras else {}
+            for e in extras:  # +kM: what the trigger flags runs a tournament among M (trigger_k)
+                if e[:1] == "k" and e[1:].isdigit():
+                    more["trigger_k"] = int(e[1:])
+                elif e != "carry":
+                    raise SystemExit(f"latency_features: --arms {full!r}: +carry or +kM after a skip arm")
+            table[full] = (steering, {**opts, **more})
     unknown = [n for n in names if n not in table]
     if unknown:
-        known = [*sorted(table), *SKIP_ALIASES, "skip@SPREAD", "skip@tasks", "skip@model", "skip@vetted", "SKIP+carry"]
+        known = [
+            *sorted(table),
+            *SKIP_ALIASES,
+            "skip@SPREAD",
+            "skip@tasks",
+            "skip@model",
+            "skip@vetted",
+            "SKIP+carry",
+            "SKIP+kM",
+        ]
         raise SystemExit(f"latency_features: --arms: unknown {unknown}; known: {known}")
     return {n: table[n] for n in names}
 
@@ -334,7 +350,7 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"{name:>10}: success {r['success']:.3f} ± {r['se'] or 0:.3f}, idle/re-plan "
             f"{r['idle_s_per_replan'] or 0:.2f} s, wall {r['episode_wall_s'] or 0:.1f} s, wm calls "
-            f"{r['wm_calls_per_episode'] or 0:.1f}, hit rate {r['spec_hit_rate']}, seam jerk {r['seam_jerk']}"
+            f"{r['wm_calls_per_episode'] or 0:.1f} ({r['wm_candidates_per_episode'] or 0:.1f} candidates), hit rate {r['spec_hit_rate']}, seam jerk {r['seam_jerk']}"
         )
     print(f"wrote {out} and {out.with_suffix('.png')}")
     return 0

@@ -66,6 +66,9 @@ class SteeringSettings(_Section):
     # the horizon, past the part the robot executes, so the next re-plan only re-samples that plan from
     # the real observation. Tournaments then alternate with carried steps (half the model calls).
     skip_vetted: bool = False
+    # A step either trigger flags runs a smaller tournament instead of none: among the first trigger_k
+    # FPS candidates (candidate 0 and the farthest from it, ...; selection "reduced"). 0 or 1: skip it.
+    trigger_k: int = Field(0, ge=0)
     # Conservative switch: leave candidate 0 only for a winner with P(beats candidate 0) >= 0.5 + this.
     switch_delta: float = Field(0.0, ge=0, le=0.5)
     # Anytime tournament: at the world model's cut-off, vote among the candidates whose frames arrived

@@ -117,6 +117,7 @@ def build_episode(steps: list[dict[str, Any]], info: dict[str, Any], outcome: st
         "seam_jerk": finite_or_none(seam_jerk(actions, replan)),
         "skipped": int(np.sum(extras["selection"] == "skipped")),
         "partial": int(np.sum(extras["selection"] == "partial")),
+        "reduced": int(np.sum(extras["selection"] == "reduced")),
         "speculation_hits": int(np.sum(extras["speculation"] == "hit")),
     }
     return Episode(

@@ -35,7 +35,16 @@ def arm_summary(results: Sequence[Any]) -> dict[str, Any]:
     }
 
 
-_TASK_KEYS = ("episodes", "success", "se", "wm_calls_per_episode", "replans", "skipped_rate", "fps_spread")
+_TASK_KEYS = (
+    "episodes",
+    "success",
+    "se",
+    "wm_calls_per_episode",
+    "wm_candidates_per_episode",
+    "replans",
+    "skipped_rate",
+    "fps_spread",
+)
 
 
 def _task_figures(results: Sequence[Any]) -> dict[str, Any]:
@@ -58,6 +67,8 @@ def _figures(results: Sequence[Any]) -> dict[str, Any]:
         "idle_s_p50": float(np.percentile(waits, 50)) / 1e3 if waits else None,
         "episode_wall_s": float(np.mean([r.wall_s for r in results])) if n else None,
         "wm_calls_per_episode": opts["wm_calls_per_episode"],
+        "wm_candidates_per_episode": opts["wm_candidates_per_episode"],
+        "reduced": opts["reduced"],
         "spec_hit_rate": hits / replans if replans and (hits or misses) else None,
         "spec_miss_rate": misses / replans if replans and (hits or misses) else None,
         # A miss also pays for the discarded plan (a sync model's call cannot be interrupted).

@@ -80,7 +80,10 @@ def option_summary(results: Sequence[Any]) -> dict[str, Any]:
         "seam_jerk": float(np.mean(jerks)) if jerks else None,
         "wm_calls_per_episode": (replans - sum(r.skipped for r in results)) / n if steered else None,
         "skipped_rate": sum(r.skipped for r in results) / replans if steered and replans else None,
+        # The world model's work: a reduced step predicts trigger_k candidates, a full one K.
+        "wm_candidates_per_episode": sum(r.predicted for r in results) / n if steered else None,
         "partial": sum(r.partial for r in results),
+        "reduced": sum(r.reduced for r in results),
         "kept_base": sum(r.kept_base for r in results),
         "fps_spread": _quantiles([v for r in results for v in r.fps_spread]),
         "switch_margin": _quantiles([v for r in results for v in r.switch_margin]),

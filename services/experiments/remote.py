@@ -77,7 +77,14 @@ class RemoteSelector:
             "model_ms": np.float32(
                 sum(chunk.timings_ms[k] for k in ("policy", "fps", "world_model", "critic"))
             ),
-            **steering_record(chunk.selection, chunk.fps_spread, chunk.switch_margin, chunk.kept_base),
+            **steering_record(
+                chunk.selection,
+                chunk.fps_spread,
+                chunk.switch_margin,
+                chunk.kept_base,
+                len(chunk.candidate_indices),
+                len(chunk.arrived),
+            ),
             "speculation": np.str_(chunk.speculation or "-"),
         }
         if chunk.fallback:

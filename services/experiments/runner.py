@@ -100,6 +100,8 @@ class EpisodeResult:
     seam_jerk: float | None = None
     skipped: int = 0
     partial: int = 0
+    reduced: int = 0  # tournaments the trigger made smaller (trigger_k)
+    predicted: int = 0  # candidates the world model was asked for (its videos, on a video model)
     kept_base: int = 0
     fps_spread: list[float] = field(default_factory=list)
     switch_margin: list[float] = field(default_factory=list)
@@ -313,7 +315,11 @@ def _summarise(job: Job, selector: str, ep: Any) -> EpisodeResult:
             for k in ("step_ms", "server_ms", "model_ms", "fps_spread", "switch_margin")
             if k in x
         },
-        **{k: int(np.sum(x[k])) for k in ("skipped", "partial", "kept_base") if k in x},
+        **{
+            k: int(np.sum(x[k]))
+            for k in ("skipped", "partial", "reduced", "predicted", "kept_base")
+            if k in x
+        },
         **_speculation(x),
         seam_jerk=finite_or_none(seam_jerk(ep.actions, x["replan_steps"])),
     )

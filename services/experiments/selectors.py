@@ -117,7 +117,14 @@ class SteeredSelector:
             "model_ms": np.float32(
                 sum(res.timings_ms.get(s, 0.0) for s in ("policy", "fps", "world_model", "critic"))
             ),
-            **steering_record(res.selection, res.fps_spread, res.switch_margin, res.kept_base),
+            **steering_record(
+                res.selection,
+                res.fps_spread,
+                res.switch_margin,
+                res.kept_base,
+                0 if res.candidates is None else len(res.candidates),
+                len(res.arrived),
+            ),
         }
         last = None
         if isinstance(self._wm, _OutcomeRecorder):

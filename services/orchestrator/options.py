@@ -55,6 +55,14 @@ def _positive_int(req: Mapping[str, Any], name: str) -> int | None:
     return v
 
 
+def _count(req: Mapping[str, Any], name: str, default: int) -> int:
+    """An integer >= 0, or ``default`` when unset."""
+    v = req.get(name, default)
+    if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+        raise InvalidArgument(f"options.{name}", f"must be an integer >= 0, got {v!r}")
+    return int(v)
+
+
 def resolve_options(
     requested: Mapping[str, Any], steering: SteeringSettings, limits: SessionLimitsInfo, horizon: int
 ) -> SessionOptions:
@@ -118,6 +126,7 @@ def resolve_options(
         skip_score=skip_score,
         skip_carry=bool(req.get("skip_carry", s.skip_carry)),
         skip_vetted=bool(req.get("skip_vetted", s.skip_vetted)),
+        trigger_k=min(_count(req, "trigger_k", s.trigger_k), int(k)),
     )
 
 

@@ -37,6 +37,7 @@ class SessionOptions:
     skip_score: float = _STEERING.skip_score
     skip_carry: bool = _STEERING.skip_carry
     skip_vetted: bool = _STEERING.skip_vetted
+    trigger_k: int = _STEERING.trigger_k
 
     @property
     def uses_tail(self) -> bool:

@@ -143,15 +143,22 @@ class Steerer:
         # They barely differ (the tournament could only pick a near twin of 0), the choice is unlikely to
         # matter, or the last tournament already judged this stretch: no world model and critic; candidate
         # 0, or the one continuing the previous chunk.
+        # A step the trigger flags with trigger_k >= 2 is "reduced" instead: a tournament among FPS's first
+        # trigger_k picks (candidate 0 and the farthest from it, ...), fewer videos and critic pairs.
         after_verdict = opt.skip_vetted and vetted and previous is not None
+        used = len(cands)
         if after_verdict or spread < opt.skip_spread or self._undecisive(obs, cands, weights, spread, opt):
-            pick = carried(cands, previous, weights) if opt.skip_carry or after_verdict else 0
-            return self._finish(t0, timings, cands[pick], opt, pick, False, "", selection="skipped", **known)
+            if opt.trigger_k < 2 or after_verdict:
+                pick = carried(cands, previous, weights) if opt.skip_carry or after_verdict else 0
+                return self._finish(
+                    t0, timings, cands[pick], opt, pick, False, "", selection="skipped", **known
+                )
+            used = min(opt.trigger_k, len(cands))
 
         stage = _Stage()
         try:
             frames, result, arrived = await bounded(
-                self._select(obs, cands, opt, stage, timings, deadline),
+                self._select(obs, cands[:used], opt, stage, timings, deadline),
                 max(0.0, deadline - self._clock()),
                 interrupt,
             )
@@ -195,6 +202,11 @@ class Steerer:
                 detail=f"{type(exc).__name__}: {exc}"[:300],
                 **known,
             )
+        # A partial step: the anytime cut-off dropped some; a reduced one: the trigger asked for fewer.
+        selection = "partial" if arrived else ""
+        if used < len(cands):  # the result in the K candidates' places (NaN for those not predicted)
+            selection, arrived = selection or "reduced", arrived or tuple(range(used))
+            result = in_k(result, range(used), len(cands))
         winner = seam_winner(result, seams, opt.seam, opt.seam_weight)
         chosen, margin, kept = conservative(result.pairwise, winner, opt.switch_delta)
         if opt.pace:
@@ -213,7 +225,7 @@ class Steerer:
             "",
             frames=frames,
             result=result,
-            selection="partial" if arrived else "",
+            selection=selection,
             arrived=arrived,
             switch_margin=margin,
             kept_base=kept,

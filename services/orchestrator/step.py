@@ -55,6 +55,7 @@ class StepOptions:
     trigger: TriggerModel | None = None  # from steering.skip_model, loaded once by from_settings
     skip_carry: bool = _STEERING.skip_carry
     skip_vetted: bool = _STEERING.skip_vetted
+    trigger_k: int = _STEERING.trigger_k
     switch_delta: float = _STEERING.switch_delta
     anytime: bool = _STEERING.anytime
     seam: str = _STEERING.seam
@@ -85,7 +86,7 @@ class StepResult:
     frames: np.ndarray | FrameRef | None = None  # [K, h, w, 3] predicted terminal frames
     result: TournamentResult | None = None
     fallback_detail: str = ""  # human-readable cause (exception text), never a traceback
-    selection: str = ""  # a steered answer not from the full tournament: "skipped" or "partial"
+    selection: str = ""  # a steered answer not from the full tournament: "skipped", "partial", "reduced"
     fps_spread: float = 0.0  # the K candidates' largest pairwise distance in FPS's metric
     arrived: tuple[int, ...] = ()  # partial: positions (of K) voted on; result is NaN for the others
     switch_margin: float = 0.0  # P(tournament winner beats candidate 0) - 0.5 (0 when candidate 0 won)
@@ -95,4 +96,4 @@ class StepResult:
     @property
     def judged(self) -> bool:
         """A tournament (full or partial) chose this chunk: the critic judged it to the horizon."""
-        return not self.fallback and self.selection in ("", "partial") and self.result is not None
+        return not self.fallback and self.selection in ("", "partial", "reduced") and self.result is not None

@@ -79,8 +79,12 @@ def explain(v: StepView) -> list[str]:
     if m < k:
         out[-1] = out[-1].replace("each one's terminal frame", "the terminal frames")
         out.append(
-            f"Anytime tournament: only {m} of the {k} candidates' predictions ({', '.join(map(str, voted))}) "
-            "arrived by the world model's cut-off; the vote was among them."
+            f"Reduced tournament: the adaptive trigger judged the choice to matter little, so only the "
+            f"first {m} of the {k} candidates ({', '.join(map(str, voted))}) were predicted and voted on "
+            "(trigger_k)."
+            if v.selection == "reduced"
+            else f"Anytime tournament: only {m} of the {k} candidates' predictions "
+            f"({', '.join(map(str, voted))}) arrived by the world model's cut-off; the vote was among them."
         )
     winner = voted[tournament(v.pairwise[np.ix_(voted, voted)]).winner]
     if v.kept_base and v.chosen == 0 and winner != 0:

@@ -118,6 +118,8 @@ def _plain_status(v: StepView) -> str:
         return "kept candidate 0 (conservative switch)"
     if v.selection == "partial":
         return f"chose {v.chosen} of the {len(v.voted)} that arrived (partial)"
+    if v.selection == "reduced":
+        return f"chose {v.chosen} of {len(v.voted)} (reduced: the candidates nearly agreed)"
     return f"chose {v.chosen}"
 
 

@@ -80,6 +80,24 @@ def test_the_re_plan_after_a_tournament_carries_its_winner_on_under_skip_vetted(
     assert res.selection == "" and res.judged and wm.calls == 3
 
 
+def test_a_flagged_step_with_trigger_k_runs_a_smaller_tournament():
+    wm, critic = CountingWorldModel(), Critic()
+    st = Steerer(FixedPolicy([0.0, 0.5, -0.5, 0.3]), wm, critic)
+    res = step(st, num_samples=4, num_candidates=4, skip_spread=99.0, trigger_k=2)
+    assert res.selection == "reduced" and res.judged and not res.fallback and wm.calls == 1
+    assert res.arrived == (0, 1) and critic.calls == 1  # one pair: candidate 0 and the farthest from it
+    assert np.isnan(res.result.votes[2:]).all() and not np.isnan(res.result.votes[:2]).any()
+    # FPS's second pick is 0.5 or -0.5 (equally far from 0.0); the critic prefers the larger value
+    assert abs(res.candidates[1, 0, 0]) == pytest.approx(0.5)
+    assert value(res) == pytest.approx(max(0.0, float(res.candidates[1, 0, 0])))
+    # not flagged: the full tournament; trigger_k at or above K: the full tournament too
+    assert step(st, num_samples=4, num_candidates=4, trigger_k=2).selection == ""
+    full = step(st, num_samples=4, num_candidates=4, skip_spread=99.0, trigger_k=4)
+    assert full.selection == "" and full.arrived == ()
+    # 0 or 1: skipped as before
+    assert step(st, num_samples=4, num_candidates=4, skip_spread=99.0, trigger_k=1).selection == "skipped"
+
+
 def test_diverse_candidates_are_steered_and_their_spread_reported():
     st = Steerer(FixedPolicy([0.0, 0.5, -0.5]), CountingWorldModel(), Critic())
     res = step(st, num_samples=3, num_candidates=3, skip_spread=0.01)
