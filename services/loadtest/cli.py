@@ -281,9 +281,15 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
     at_load = next(p for p in points if p["robots"] == load)
     steps = sum(p["steps"] for p in points)
     skipped = sum(p["selections"].get("skipped", 0) for p in points)
-    if skipped:  # the trigger's measured share moves the bound only by the shorter cycles it brings
+    reduced = sum(p["selections"].get("reduced", 0) for p in points)
+    if skipped or reduced:  # the trigger's measured shares: shorter cycles, fewer videos per step
         ideal["at_skip_share"] = cost.ideal(
-            budget, k, margin_s=float(settings.steering.deadline_margin_s), skip_share=skipped / steps
+            budget,
+            k,
+            margin_s=float(settings.steering.deadline_margin_s),
+            skip_share=skipped / steps,
+            reduced_share=reduced / steps,
+            reduced_k=min(int(settings.steering.trigger_k), k) if reduced else 0,
         )
     report = {
         "budget_s": budget,

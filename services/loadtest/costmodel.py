@@ -150,7 +150,13 @@ class CostModel:
         return self.policy_s(1) + self.world_model_s(k) + self.critic_s(1)
 
     def ideal(
-        self, budget_s: float, k: int, margin_s: float = 0.05, skip_share: float = 0.0
+        self,
+        budget_s: float,
+        k: int,
+        margin_s: float = 0.05,
+        skip_share: float = 0.0,
+        reduced_share: float = 0.0,
+        reduced_k: int = 0,
     ) -> dict[str, Any]:
         """The most robots any schedule could serve with every step within ``budget_s``.
 
@@ -163,16 +169,38 @@ class CostModel:
         cost the node nothing past the policy but bring their robot back after ``think_s``, so a robot's
         mean cycle shrinks with its load: the video and critic bounds rise by s x think / (1 - s) seconds
         of cycle, not by 1 / (1 - s).
+
+        ``reduced_share`` of the steps run a tournament among ``reduced_k`` candidates (steering.trigger_k):
+        they hold their robot like a full step but cost the node ``reduced_k`` videos instead of K, so the
+        video bound rises with K over the mean videos per steered step (the critic's by its pairs).
         """
         if not 0.0 <= skip_share < 1.0:
             raise ValueError(f"skip_share must be in [0, 1), got {skip_share}")
-        s = skip_share
+        if not (0.0 <= reduced_share <= 1.0 - skip_share and 0 <= reduced_k <= k):
+            raise ValueError(
+                f"reduced_share must be in [0, 1 - skip_share] and reduced_k in [0, K], got "
+                f"{reduced_share}, {reduced_k}"
+            )
+        s, r = skip_share, reduced_share
         cycle = budget_s + self.think_s
         mean_cycle = (1.0 - s) * cycle + s * self.think_s  # per step, skipped or steered
         lone = self.lone_step_s(k)
+        # per steered step, relative to a full one: videos, and the critic's pairs
+        videos = ((1.0 - s - r) * k + r * reduced_k) / ((1.0 - s) * k)
+        pairs = ((1.0 - s - r) * k * (k - 1) + r * reduced_k * (reduced_k - 1)) / (
+            (1.0 - s) * max(k * (k - 1), 1)
+        )
         bounds = {
-            "world_model": self.gpus / (k * self.gpus_per_video * self.video_s) * mean_cycle / (1.0 - s),
-            "critic": self.critic_max_batch / self.critic_s(self.critic_max_batch) * mean_cycle / (1.0 - s),
+            "world_model": self.gpus
+            / (k * self.gpus_per_video * self.video_s)
+            * mean_cycle
+            / (1.0 - s)
+            / videos,
+            "critic": self.critic_max_batch
+            / self.critic_s(self.critic_max_batch)
+            * mean_cycle
+            / (1.0 - s)
+            / max(pairs, 1e-9),
             "policy": self.policy_max_batch / self.policy_s(self.policy_max_batch) * mean_cycle,
         }
         limit = min(bounds, key=bounds.get)
@@ -180,6 +208,8 @@ class CostModel:
         return {
             "robots": robots,
             "skip_share": s,
+            "reduced_share": r,
+            "reduced_k": reduced_k,
             "lone_step_s": lone,
             "bounds": bounds,
             "limited_by": "lone step over budget" if lone > budget_s - margin_s else limit,

@@ -83,3 +83,20 @@ def test_files_round_trip_and_unknown_fields(tmp_path):
         CostModel.load(tmp_path / "missing.json")
     with pytest.raises(ValueError, match="--preset: unknown cost model 'nope'"):
         preset("nope")
+
+
+def test_reduced_tournaments_free_videos_where_skips_only_shorten_cycles():
+    """A reduced step holds its robot like a full one but costs trigger_k videos instead of K: half the
+    steps at 2 of 5 lift the video bound by 5 / 3.5 (paper-h100: 4 -> 6 robots)."""
+    cm = preset("paper-h100")
+    off, on = cm.ideal(25.0, 5), cm.ideal(25.0, 5, reduced_share=0.5, reduced_k=2)
+    assert on["bounds"]["world_model"] / off["bounds"]["world_model"] == pytest.approx(5 / 3.5)
+    assert on["bounds"]["critic"] / off["bounds"]["critic"] == pytest.approx(20 / (0.5 * 20 + 0.5 * 2))
+    assert (off["robots"], on["robots"], on["reduced_share"], on["reduced_k"]) == (4, 6, 0.5, 2)
+    assert cm.ideal(25.0, 5, reduced_share=0.5, reduced_k=5)["robots"] == 4  # trigger_k = K: no saving
+    both = cm.ideal(25.0, 5, skip_share=0.2, reduced_share=0.3, reduced_k=2)
+    x = 8 / (5 * cm.video_s) * (26.6 + 0.2 * 1.6 / 0.8)
+    assert both["bounds"]["world_model"] == pytest.approx(x / ((0.5 * 5 + 0.3 * 2) / (0.8 * 5)))
+    for bad in (dict(reduced_share=0.9, skip_share=0.2, reduced_k=2), dict(reduced_share=0.2, reduced_k=6)):
+        with pytest.raises(ValueError, match="reduced_share"):
+            cm.ideal(25.0, 5, **bad)
