@@ -17,8 +17,7 @@ measured by ``bench/results/anytime_loadtest.json``, not here.
 
 Trigger sweeps: ``skip@X`` arms (the trigger at ``skip_spread`` X), ``skip@tasks`` (each task at its
 own threshold from ``--skip-tasks``, a ``bench/skip_spread_tasks.py`` report chosen on another block) and
-``skip@model`` (the learned trigger of ``--skip-model`` at its fitted ``skip_score``); ``skip@vetted``
-(``skip_vetted``: the re-plan after each tournament carries its winner on). ``+carry`` after a skip arm
+``skip@model`` (the learned trigger of ``--skip-model`` at its fitted ``skip_score``). ``+carry`` after a skip arm
 adds ``skip_carry`` (a skipped step takes the candidate continuing the previous chunk); ``+kM`` adds
 ``trigger_k`` M (what the trigger flags runs a tournament among FPS's first M candidates instead).
 
@@ -92,8 +91,6 @@ def arms(
                     f"with `thresholds` ({type(exc).__name__})"
                 ) from None
             table[name] = (True, {"skip_spread_tasks": {str(t): float(x) for t, x in thresholds.items()}})
-        elif name == "skip@vetted":
-            table[name] = (True, {"skip_vetted": True})
         elif head == "skip" and at:
             try:
                 table[name] = (True, {"skip_spread": float(value)})
@@ -116,7 +113,6 @@ def arms(
             "skip@SPREAD",
             "skip@tasks",
             "skip@model",
-            "skip@vetted",
             "SKIP+carry",
             "SKIP+kM",
         ]

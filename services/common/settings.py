@@ -62,10 +62,6 @@ class SteeringSettings(_Section):
     # distance) the previous chunk's unexecuted tail, which the last tournament judged to its horizon,
     # instead of candidate 0. Without a tail (first step, another replica) candidate 0 as before.
     skip_carry: bool = False
-    # Skip (and carry on) the re-plan right after a tournament: the tournament judged its winner's frame at
-    # the horizon, past the part the robot executes, so the next re-plan only re-samples that plan from
-    # the real observation. Tournaments then alternate with carried steps (half the model calls).
-    skip_vetted: bool = False
     # A step either trigger flags runs a smaller tournament instead of none: among the first trigger_k
     # FPS candidates (candidate 0 and the farthest from it, ...; selection "reduced"). 0 or 1: skip it.
     trigger_k: int = Field(0, ge=0)

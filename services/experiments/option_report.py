@@ -19,7 +19,6 @@ from services.orchestrator.choice import SEAM_MODES
 ARM_OPTIONS = (
     "skip_spread",
     "skip_carry",
-    "skip_vetted",
     "switch_delta",
     "anytime",
     "seam",

@@ -150,7 +150,6 @@ def evaluate(
         "debias": st.debias,
         "skip_spread": st.skip_spread,
         "skip_carry": st.skip_carry,
-        "skip_vetted": st.skip_vetted,
         "switch_delta": st.switch_delta,
         "anytime": st.anytime,
         "seam": st.seam,

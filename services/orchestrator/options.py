@@ -78,7 +78,7 @@ def resolve_options(
         raise InvalidArgument(
             "options.task", f"is {len(task)} characters, over the limit of {MAX_TASK_CHARS}"
         )
-    for name in ("steering", "debias", "anytime", "speculate", "skip_carry", "skip_vetted"):
+    for name in ("steering", "debias", "anytime", "speculate", "skip_carry"):
         if name in req and not isinstance(req[name], bool):
             raise InvalidArgument(f"options.{name}", f"must be a boolean, got {req[name]!r}")
     n_req, k_req = _positive_int(req, "num_samples"), _positive_int(req, "num_candidates")
@@ -125,7 +125,6 @@ def resolve_options(
         speculate=bool(req.get("speculate", s.speculate)),
         skip_score=skip_score,
         skip_carry=bool(req.get("skip_carry", s.skip_carry)),
-        skip_vetted=bool(req.get("skip_vetted", s.skip_vetted)),
         trigger_k=min(_count(req, "trigger_k", s.trigger_k), int(k)),
     )
 

@@ -115,7 +115,7 @@ class Pipeline:
     ) -> None:
         """Plan ``obs.seq + 1`` in the background from the predicted observation after the robot runs
         ``result``'s first ``execute_steps``, with ``options`` (the step options the fresh plan of that
-        seq would have: its seed, the session's deadline); ``previous``: its seam tail (``result``'s)."""
+        seq would have: its seed, the session's deadline); ``previous``: its seam tail."""
         seq = obs.seq + 1
         now = self._mono()
         seen = self._history.get(session_id)
@@ -152,10 +152,7 @@ class Pipeline:
                     prediction.set_result(None)
                     raise
                 prediction.set_result(predicted)
-                vetted = previous is not None and result.judged
-                return await self.steerer.step(
-                    predicted, options, interrupt=cut, previous=previous, vetted=vetted
-                )
+                return await self.steerer.step(predicted, options, interrupt=cut, previous=previous)
             finally:
                 if not prediction.done():
                     prediction.set_result(None)

@@ -36,13 +36,12 @@ class SessionOptions:
     speculate: bool = _STEERING.speculate
     skip_score: float = _STEERING.skip_score
     skip_carry: bool = _STEERING.skip_carry
-    skip_vetted: bool = _STEERING.skip_vetted
     trigger_k: int = _STEERING.trigger_k
 
     @property
     def uses_tail(self) -> bool:
         """Its steps need the previous chunk's unexecuted tail (seam term, carried skips)."""
-        return self.seam != "off" or self.skip_carry or self.skip_vetted
+        return self.seam != "off" or self.skip_carry
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

@@ -105,13 +105,11 @@ class Steerer:
         *,
         interrupt: asyncio.Event | None = None,
         previous: np.ndarray | None = None,
-        vetted: bool = False,
     ) -> StepResult:
         """Plan one observation. ``interrupt`` set (a server shutting down): a step that has its base
         sample answers with it at once (fallback ``draining``); one still waiting for the policy fails
         (``StepFailed("draining")``). ``previous``: the previous chunk's actions the robot has not
-        executed (``[L, D]``), for seam-aware selection and carried skips; None: no seam term this step.
-        ``vetted``: a tournament chose that previous chunk (``skip_vetted`` skips this step then)."""
+        executed (``[L, D]``), for seam-aware selection and carried skips; None: no seam term this step."""
         opt = options or self.options
         t0 = self._clock()
         deadline = t0 + opt.deadline_s - opt.deadline_margin_s
@@ -140,16 +138,14 @@ class Steerer:
         seams = seam_distances(cands, previous, weights) if opt.seam != "off" else None
         timings["fps"] = (self._clock() - t) * 1e3
         known: dict[str, Any] = dict(idx=idx, cands=cands, fps_spread=spread, seam_distances=seams)
-        # They barely differ (the tournament could only pick a near twin of 0), the choice is unlikely to
-        # matter, or the last tournament already judged this stretch: no world model and critic; candidate
-        # 0, or the one continuing the previous chunk.
+        # They barely differ (the tournament could only pick a near twin of 0), or the choice is unlikely
+        # to matter: no world model and critic; candidate 0, or the one continuing the previous chunk.
         # A step the trigger flags with trigger_k >= 2 is "reduced" instead: a tournament among FPS's first
         # trigger_k picks (candidate 0 and the farthest from it, ...), fewer videos and critic pairs.
-        after_verdict = opt.skip_vetted and vetted and previous is not None
         used = len(cands)
-        if after_verdict or spread < opt.skip_spread or self._undecisive(obs, cands, weights, spread, opt):
-            if opt.trigger_k < 2 or after_verdict:
-                pick = carried(cands, previous, weights) if opt.skip_carry or after_verdict else 0
+        if spread < opt.skip_spread or self._undecisive(obs, cands, weights, spread, opt):
+            if opt.trigger_k < 2:
+                pick = carried(cands, previous, weights) if opt.skip_carry else 0
                 return self._finish(
                     t0, timings, cands[pick], opt, pick, False, "", selection="skipped", **known
                 )

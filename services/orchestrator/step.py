@@ -54,7 +54,6 @@ class StepOptions:
     skip_score: float = _STEERING.skip_score
     trigger: TriggerModel | None = None  # from steering.skip_model, loaded once by from_settings
     skip_carry: bool = _STEERING.skip_carry
-    skip_vetted: bool = _STEERING.skip_vetted
     trigger_k: int = _STEERING.trigger_k
     switch_delta: float = _STEERING.switch_delta
     anytime: bool = _STEERING.anytime
@@ -92,8 +91,3 @@ class StepResult:
     switch_margin: float = 0.0  # P(tournament winner beats candidate 0) - 0.5 (0 when candidate 0 won)
     kept_base: bool = False  # the conservative switch kept candidate 0
     seam_distances: np.ndarray | None = None  # [K] RMS distance to the previous chunk's unexecuted tail
-
-    @property
-    def judged(self) -> bool:
-        """A tournament (full or partial) chose this chunk: the critic judged it to the horizon."""
-        return not self.fallback and self.selection in ("", "partial", "reduced") and self.result is not None

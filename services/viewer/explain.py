@@ -61,9 +61,9 @@ def explain(v: StepView) -> list[str]:
         )
         return [
             f"The adaptive trigger skipped the world model and critic: the K={k} candidates agreed within "
-            f"the session's skip_spread{spread}, the learned trigger (skip_score) judged the choice "
-            "unlikely to change the episode, or the previous step's tournament had already judged this "
-            f"stretch (skip_vetted), so {pick}. Not a fallback: there was nothing worth choosing between."
+            f"the session's skip_spread{spread}, or the learned trigger (skip_score) judged the choice "
+            f"unlikely to change the episode, so {pick}. Not a fallback: there was nothing worth choosing "
+            "between."
         ]
     if v.chosen < 0 or v.chosen >= k or v.pairwise is None:
         return [

@@ -113,7 +113,8 @@ def _plain_status(v: StepView) -> str:
     if v.fallback:
         return f"fallback: {v.reason}"
     if v.selection == "skipped":
-        return "skipped: candidate 0 (the candidates agreed)"
+        pick = "candidate 0" if v.chosen == 0 else f"carried candidate {v.chosen} on"
+        return f"skipped: {pick} (the candidates agreed)"
     if v.kept_base:
         return "kept candidate 0 (conservative switch)"
     if v.selection == "partial":

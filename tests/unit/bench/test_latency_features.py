@@ -27,6 +27,13 @@ def test_all_is_every_feature_at_once_and_unknown_arms_are_refused():
     assert latency_features.arms(["skip@3.5"]) == {"skip@3.5": (True, {"skip_spread": 3.5})}
     with pytest.raises(SystemExit, match="skip@SPREAD"):
         latency_features.arms(["skip@wide"])
+    # +carry and +kM add skip_carry and trigger_k to a skip arm
+    assert latency_features.arms(["skip@3.2+carry", "skip@4.2+k2"]) == {
+        "skip@3.2+carry": (True, {"skip_spread": 3.2, "skip_carry": True}),
+        "skip@4.2+k2": (True, {"skip_spread": 4.2, "trigger_k": 2}),
+    }
+    with pytest.raises(SystemExit, match=r"\+carry or \+kM"):
+        latency_features.arms(["skip@3.2+fast"])
 
 
 def test_the_per_task_arm_reads_its_thresholds_from_a_selection_report(tmp_path):

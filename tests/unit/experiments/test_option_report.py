@@ -4,7 +4,7 @@ from services.experiments.option_report import option_summary, parse_arm_set
 from services.experiments.runner import EpisodeResult
 
 
-def _ep(replans, skipped, spreads, margins, jerk, partial=0, kept=0):
+def _ep(replans, skipped, spreads, margins, jerk, partial=0, kept=0, reduced=0, predicted=0):
     return EpisodeResult(
         task="t",
         ic=100,
@@ -18,6 +18,8 @@ def _ep(replans, skipped, spreads, margins, jerk, partial=0, kept=0):
         seam_jerk=jerk,
         skipped=skipped,
         partial=partial,
+        reduced=reduced,
+        predicted=predicted,
         kept_base=kept,
         fps_spread=spreads,
         switch_margin=margins,
@@ -37,8 +39,12 @@ def test_the_summary_counts_world_model_calls_and_reports_the_spreads():
     assert (
         s["fps_spread"]["n"] == 6 and s["fps_spread"]["p10"] < s["fps_spread"]["p50"] < s["fps_spread"]["p90"]
     )
+    # a reduced step still calls the world model, for fewer candidates
+    r = option_summary([_ep(4, 1, [1.0] * 4, [0.0] * 4, None, reduced=2, predicted=5 + 2 + 2)])
+    assert r["wm_calls_per_episode"] == 3 and r["wm_candidates_per_episode"] == 9 and r["reduced"] == 2
     base = option_summary([_ep(3, 0, [], [], 0.9)])  # no steering step: no world model, no spreads
     assert base["wm_calls_per_episode"] is None and base["fps_spread"] is None and base["seam_jerk"] == 0.9
+    assert base["wm_candidates_per_episode"] is None
 
 
 def test_arm_options_parse_to_typed_values_and_refuse_unknown_arms_or_keys():

@@ -255,7 +255,8 @@ def test_issue_19_options_are_session_options_with_the_servers_defaults():
         ({"switch_delta": 0.6}, "options.switch_delta"),
         ({"anytime": 1}, "options.anytime"),
         ({"skip_carry": "yes"}, "options.skip_carry"),
-        ({"skip_vetted": 1}, "options.skip_vetted"),
+        ({"trigger_k": -1}, "options.trigger_k"),
+        ({"trigger_k": 1.5}, "options.trigger_k"),
         ({"seam": "smooth"}, "options.seam"),
         ({"seam_weight": "a"}, "options.seam_weight"),
     ]:
@@ -314,20 +315,11 @@ def test_carrying_sessions_keep_the_previous_tail_for_their_skipped_steps():
     run(main())
 
 
-def test_skip_vetted_sessions_alternate_tournaments_and_carried_steps():
-    async def main():
-        svc = service()
-        sid = (await svc.open_session({"task": "push", "skip_vetted": True}, "robot")).session_id
-        picks = [(await svc.step(sid, observation(i))).result for i in range(4)]
-        assert [r.selection for r in picks] == ["", "skipped", "", "skipped"]
-        tail = picks[0].actions[picks[0].execute_steps :]
-        d = np.mean(((picks[1].candidates[:, : len(tail)] - tail) * [1, 1, 1, 0.5]) ** 2, axis=(1, 2))
-        assert picks[1].chosen_index == int(np.argmin(d))
-        after_gap = await svc.step(sid, observation(6))  # observation 5 never came: no verdict to carry on
-        assert after_gap.result.selection == ""
-        assert svc.resolve_options({"task": "push"}).skip_vetted is False
-
-    run(main())
+def test_trigger_k_is_a_session_option_capped_at_k():
+    svc = service()
+    assert svc.resolve_options({"task": "push"}).trigger_k == 0  # off unless asked
+    assert svc.resolve_options({"num_candidates": 3, "trigger_k": 2}).trigger_k == 2
+    assert svc.resolve_options({"num_candidates": 3, "trigger_k": 9}).trigger_k == 3  # a full tournament
 
 
 def test_gripper_dims_past_the_policys_action_layout_fail_start_up():

@@ -60,31 +60,11 @@ def test_a_carried_skip_takes_the_candidate_nearest_the_previous_tail():
     assert res.selection == "" and value(res) == pytest.approx(0.5) and wm.calls == 1
 
 
-def test_the_re_plan_after_a_tournament_carries_its_winner_on_under_skip_vetted():
-    wm, critic = CountingWorldModel(), Critic()
-    st = Steerer(FixedPolicy([0.0, 0.5, -0.5, 0.3]), wm, critic)
-    tail = np.full((3, D), 0.28)
-
-    res = asyncio.run(
-        st.step(
-            OBS, StepOptions(num_samples=4, num_candidates=4, skip_vetted=True), previous=tail, vetted=True
-        )
-    )
-    assert res.selection == "skipped" and not res.judged and wm.calls == 0 and critic.calls == 0
-    assert value(res) == pytest.approx(0.3)  # the candidate continuing the judged chunk, not candidate 0
-    # after a chunk no tournament chose, or without its tail, or with the option off: a tournament
-    for kw in (dict(previous=tail, vetted=False), dict(previous=None, vetted=True)):
-        res = asyncio.run(st.step(OBS, StepOptions(num_samples=4, num_candidates=4, skip_vetted=True), **kw))
-        assert res.selection == "" and res.judged
-    res = asyncio.run(st.step(OBS, StepOptions(num_samples=4, num_candidates=4), previous=tail, vetted=True))
-    assert res.selection == "" and res.judged and wm.calls == 3
-
-
 def test_a_flagged_step_with_trigger_k_runs_a_smaller_tournament():
     wm, critic = CountingWorldModel(), Critic()
     st = Steerer(FixedPolicy([0.0, 0.5, -0.5, 0.3]), wm, critic)
     res = step(st, num_samples=4, num_candidates=4, skip_spread=99.0, trigger_k=2)
-    assert res.selection == "reduced" and res.judged and not res.fallback and wm.calls == 1
+    assert res.selection == "reduced" and not res.fallback and wm.calls == 1
     assert res.arrived == (0, 1) and critic.calls == 1  # one pair: candidate 0 and the farthest from it
     assert np.isnan(res.result.votes[2:]).all() and not np.isnan(res.result.votes[:2]).any()
     # FPS's second pick is 0.5 or -0.5 (equally far from 0.0); the critic prefers the larger value

@@ -16,14 +16,3 @@ def test_the_tail_is_what_the_robot_did_not_execute_of_the_chunk_right_before():
     assert t.get("a", 5) is None and t.get("b", 1) is not None
     t.drop("b")
     assert t.get("b", 1) is None
-
-
-def test_a_tail_remembers_whether_a_tournament_chose_its_chunk():
-    t = Tails()
-    chunk = np.zeros((8, 2), np.float32)
-    t.put("a", 3, chunk, 4, vetted=True)
-    assert t.vetted("a", 4) and not t.vetted("a", 5)  # only for the observation right after
-    t.put("a", 4, chunk, 4)
-    assert not t.vetted("a", 5) and t.get("a", 5) is not None
-    t.put("a", 5, chunk, 8, vetted=True)  # nothing left of it: no tail, nothing to carry on
-    assert not t.vetted("a", 6) and not t.vetted("b", 1)

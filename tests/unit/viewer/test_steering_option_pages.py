@@ -24,9 +24,18 @@ from tests.unit.orchestrator.fakes import (
 )
 
 
-def _session(rec, values, delays, opts, steps=1):
+class _Rotating(FixedPolicy):
+    """Each call's values are the last one's rotated by one (so candidate 0 changes between steps)."""
+
+    def sample(self, obs, n):
+        out = super().sample(obs, n)
+        self.values = self.values[1:] + self.values[:1]
+        return out
+
+
+def _session(rec, values, delays, opts, steps=1, policy=FixedPolicy):
     svc = SteeringService(
-        Steerer(FixedPolicy(values), SlowForSomeWorldModel(delays), SigmoidCritic()),
+        Steerer(policy(values), SlowForSomeWorldModel(delays), SigmoidCritic()),
         MemorySessionStore(60),
         settings(),
         rec,
@@ -59,7 +68,9 @@ def client(tmp_path_factory):
     _session(rec, [0.0, 0.001, 0.002], [0.0] * 3, {"skip_spread": 1.0})  # episode 0: skipped
     _session(rec, [0.0, 0.9, 0.5], [0.0, 30.0, 0.0], {"anytime": True})  # 1: position 1 never arrives
     _session(rec, [0.0, 0.02, -0.9], [0.0] * 3, {"switch_delta": 0.2})  # 2: the winner is not clear enough
-    _session(rec, [0.0, 0.9, 0.5], [0.0] * 3, {"skip_vetted": True}, steps=2)  # 3: step 1 carries 0.9 on
+    # 3: step 0 skipped (no tail yet: candidate 0, 0.0); at step 1 candidate 0 is 0.9, the carried one 0.0
+    _session(rec, [0.0, 0.9, 0.5], [0.0] * 3, {"skip_spread": 99.0, "skip_carry": True}, 2, _Rotating)
+    _session(rec, [0.0, 0.9, 0.5], [0.0] * 3, {"skip_spread": 99.0, "trigger_k": 2})  # 4: reduced
     assert rec.drain(10)
     with TestClient(build_app(root)) as c:
         yield c
@@ -85,7 +96,9 @@ def test_skipped_partial_and_kept_steps_say_so(client):
     assert _status(kept) == "kept candidate 0 (conservative switch)" and "conservative switch kept" in kept
     assert "Warning" not in partial + kept + skipped
     carried = client.get("/viewer/episodes/3/steps/1").text
-    assert (
-        _status(carried).startswith("skipped") and "continuing the previous chunk, was carried on" in carried
-    )
-    assert "skip_vetted" in carried and "Not a fallback" in carried
+    assert _status(carried) == "skipped: carried candidate 1 on (the candidates agreed)"
+    assert "continuing the previous chunk, was carried on" in carried
+    assert "Not a fallback" in carried
+    reduced = client.get("/viewer/episodes/4/steps/0").text
+    assert _status(reduced).startswith("chose") and "(reduced" in _status(reduced)
+    assert "Reduced tournament" in reduced and "first 2 of the 3" in reduced
