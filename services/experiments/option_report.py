@@ -19,6 +19,8 @@ from services.orchestrator.choice import SEAM_MODES
 ARM_OPTIONS = (
     "skip_spread",
     "skip_carry",
+    "trigger_k",
+    "skip_margin",
     "switch_delta",
     "anytime",
     "seam",

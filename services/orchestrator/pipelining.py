@@ -152,7 +152,9 @@ class Pipeline:
                     prediction.set_result(None)
                     raise
                 prediction.set_result(predicted)
-                return await self.steerer.step(predicted, options, interrupt=cut, previous=previous)
+                return await self.steerer.step(
+                    predicted, options, interrupt=cut, previous=previous, previous_margin=result.verdict
+                )
             finally:
                 if not prediction.done():
                     prediction.set_result(None)
