@@ -91,17 +91,12 @@ def arms(
                     f"with `thresholds` ({type(exc).__name__})"
                 ) from None
             table[name] = (True, {"skip_spread_tasks": {str(t): float(x) for t, x in thresholds.items()}})
-        elif head == "margin" and at:  # margin@X: the history trigger at skip_margin X
-            try:
-                table[name] = (True, {"skip_margin": float(value)})
-            except ValueError:
-                raise SystemExit(f"latency_features: --arms {name!r}: margin@MARGIN, a number") from None
         elif head == "skip" and at:
             try:
                 table[name] = (True, {"skip_spread": float(value)})
             except ValueError:
                 raise SystemExit(f"latency_features: --arms {name!r}: skip@SPREAD, a number") from None
-        if extras and name in table and head in ("skip", "margin"):
+        if extras and name in table and head == "skip":
             steering, opts = table[name]
             more = {"skip_carry": True} if "carry" in extras else {}
             for e in extras:  # +kM: what the trigger flags runs a tournament among M (trigger_k)
@@ -118,7 +113,6 @@ def arms(
             "skip@SPREAD",
             "skip@tasks",
             "skip@model",
-            "margin@MARGIN",
             "SKIP+carry",
             "SKIP+kM",
         ]

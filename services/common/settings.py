@@ -65,11 +65,6 @@ class SteeringSettings(_Section):
     # A step either trigger flags runs a smaller tournament instead of none: among the first trigger_k
     # FPS candidates (candidate 0 and the farthest from it, ...; selection "reduced"). 0 or 1: skip it.
     trigger_k: int = Field(0, ge=0)
-    # History trigger: flag the re-plan after a tournament whose winner beat candidate 0 by less than this
-    # (the switch margin P - 0.5; 0 when candidate 0 won): by the critic's own estimate that tournament
-    # gained little, and the next, from nearly the same state, likely gains little too. A flagged step
-    # gives the one after it no verdict, so it is never flagged twice in a row by this. 0: off.
-    skip_margin: float = Field(0.0, ge=0, le=0.5)
     # Conservative switch: leave candidate 0 only for a winner with P(beats candidate 0) >= 0.5 + this.
     switch_delta: float = Field(0.0, ge=0, le=0.5)
     # Anytime tournament: at the world model's cut-off, vote among the candidates whose frames arrived

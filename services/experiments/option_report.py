@@ -20,7 +20,6 @@ ARM_OPTIONS = (
     "skip_spread",
     "skip_carry",
     "trigger_k",
-    "skip_margin",
     "switch_delta",
     "anytime",
     "seam",

@@ -98,16 +98,12 @@ class SteeredSelector:
         self.seed, self.ic, self.robot = seed, ic, robot
         self._loop = asyncio.new_event_loop()
         self._tail: np.ndarray | None = None  # what the robot did not execute of the last chunk (seam)
-        self._margin: float | None = None  # the last tournament's switch margin (skip_margin)
 
     def __call__(self, obs: Observation) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         self._seeded.next_seed = replan_seed(self.seed, self.ic, obs.task, obs.seq)
         sent = pixels_only(obs) if self.robot == "pixels" else obs
         opt = self.steerer.options
-        res = self._loop.run_until_complete(
-            self.steerer.step(sent, previous=self._tail, previous_margin=self._margin)
-        )
-        self._margin = res.verdict
+        res = self._loop.run_until_complete(self.steerer.step(sent, previous=self._tail))
         uses_tail = opt.seam != "off" or opt.skip_carry
         self._tail = res.actions[res.execute_steps :] if uses_tail else None
         k = opt.num_candidates

@@ -151,7 +151,6 @@ def evaluate(
         "skip_spread": st.skip_spread,
         "skip_carry": st.skip_carry,
         "trigger_k": st.trigger_k,
-        "skip_margin": st.skip_margin,
         "switch_delta": st.switch_delta,
         "anytime": st.anytime,
         "seam": st.seam,

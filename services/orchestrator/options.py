@@ -126,7 +126,6 @@ def resolve_options(
         skip_score=skip_score,
         skip_carry=bool(req.get("skip_carry", s.skip_carry)),
         trigger_k=min(_count(req, "trigger_k", s.trigger_k), int(k)),
-        skip_margin=_number(req, "skip_margin", s.skip_margin, 0.0, 0.5),
     )
 
 

@@ -152,9 +152,7 @@ class Pipeline:
                     prediction.set_result(None)
                     raise
                 prediction.set_result(predicted)
-                return await self.steerer.step(
-                    predicted, options, interrupt=cut, previous=previous, previous_margin=result.verdict
-                )
+                return await self.steerer.step(predicted, options, interrupt=cut, previous=previous)
             finally:
                 if not prediction.done():
                     prediction.set_result(None)

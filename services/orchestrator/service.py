@@ -276,7 +276,7 @@ class SteeringService:
         if updated is None:
             raise SessionNotFound(f"session {session_id[:64]!r} ended or expired during the step")
         if opts.uses_tail:
-            self.tails.put(session_id, obs.seq, result.actions, result.execute_steps, result.verdict)
+            self.tails.put(session_id, obs.seq, result.actions, result.execute_steps)
         reply = StepReply(
             session_id=session_id,
             seq=obs.seq,
@@ -323,7 +323,6 @@ class SteeringService:
                     self.step_options(opts, b, obs.seq),
                     interrupt=self.steps.interrupt(),
                     previous=previous,
-                    previous_margin=self.tails.margin(session_id, obs.seq),
                 )
             except StepFailed as exc:
                 if exc.kind == "deadline":

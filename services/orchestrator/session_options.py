@@ -37,12 +37,11 @@ class SessionOptions:
     skip_score: float = _STEERING.skip_score
     skip_carry: bool = _STEERING.skip_carry
     trigger_k: int = _STEERING.trigger_k
-    skip_margin: float = _STEERING.skip_margin
 
     @property
     def uses_tail(self) -> bool:
         """Its steps need the previous chunk's unexecuted tail (seam term, carried skips)."""
-        return self.seam != "off" or self.skip_carry or self.skip_margin > 0
+        return self.seam != "off" or self.skip_carry
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

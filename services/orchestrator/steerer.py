@@ -105,13 +105,11 @@ class Steerer:
         *,
         interrupt: asyncio.Event | None = None,
         previous: np.ndarray | None = None,
-        previous_margin: float | None = None,
     ) -> StepResult:
         """Plan one observation. ``interrupt`` set (a server shutting down): a step that has its base
         sample answers with it at once (fallback ``draining``); one still waiting for the policy fails
         (``StepFailed("draining")``). ``previous``: the previous chunk's actions the robot has not
-        executed (``[L, D]``), for seam-aware selection and carried skips; None: no seam term this step.
-        ``previous_margin``: the switch margin of the tournament that chose that chunk (``skip_margin``)."""
+        executed (``[L, D]``), for seam-aware selection and carried skips; None: no seam term this step."""
         opt = options or self.options
         t0 = self._clock()
         deadline = t0 + opt.deadline_s - opt.deadline_margin_s
@@ -145,8 +143,7 @@ class Steerer:
         # A step the trigger flags with trigger_k >= 2 is "reduced" instead: a tournament among FPS's first
         # trigger_k picks (candidate 0 and the farthest from it, ...), fewer videos and critic pairs.
         used = len(cands)
-        quiet = opt.skip_margin > 0 and previous_margin is not None and previous_margin < opt.skip_margin
-        if quiet or spread < opt.skip_spread or self._undecisive(obs, cands, weights, spread, opt):
+        if spread < opt.skip_spread or self._undecisive(obs, cands, weights, spread, opt):
             if opt.trigger_k < 2:
                 pick = carried(cands, previous, weights) if opt.skip_carry else 0
                 return self._finish(

@@ -55,7 +55,6 @@ class StepOptions:
     trigger: TriggerModel | None = None  # from steering.skip_model, loaded once by from_settings
     skip_carry: bool = _STEERING.skip_carry
     trigger_k: int = _STEERING.trigger_k
-    skip_margin: float = _STEERING.skip_margin
     switch_delta: float = _STEERING.switch_delta
     anytime: bool = _STEERING.anytime
     seam: str = _STEERING.seam
@@ -92,9 +91,3 @@ class StepResult:
     switch_margin: float = 0.0  # P(tournament winner beats candidate 0) - 0.5 (0 when candidate 0 won)
     kept_base: bool = False  # the conservative switch kept candidate 0
     seam_distances: np.ndarray | None = None  # [K] RMS distance to the previous chunk's unexecuted tail
-
-    @property
-    def verdict(self) -> float | None:
-        """The switch margin of the tournament that chose this chunk (full, partial or reduced); None when
-        no tournament did (skipped, fallback, steering off): what ``skip_margin`` judges the next step by."""
-        return None if self.fallback or self.result is None else self.switch_margin

@@ -16,15 +16,11 @@ import numpy as np
 class Tails:
     def __init__(self, max_sessions: int = 4096) -> None:
         self.max_sessions = int(max_sessions)
-        self._items: OrderedDict[str, tuple[int, np.ndarray, float | None]] = OrderedDict()
+        self._items: OrderedDict[str, tuple[int, np.ndarray]] = OrderedDict()
 
-    def put(
-        self, session_id: str, seq: int, actions: np.ndarray, execute_steps: int, margin: float | None = None
-    ) -> None:
-        """The chunk answered to ``seq``: the robot runs its first ``execute_steps``, the rest is the tail;
-        ``margin``: the switch margin of the tournament that chose it (None: no tournament did)."""
-        tail = np.asarray(actions)[int(execute_steps) :].copy()
-        self._items[session_id] = (int(seq), tail, None if margin is None else float(margin))
+    def put(self, session_id: str, seq: int, actions: np.ndarray, execute_steps: int) -> None:
+        """The chunk answered to ``seq``: the robot runs its first ``execute_steps``, the rest is the tail."""
+        self._items[session_id] = (int(seq), np.asarray(actions)[int(execute_steps) :].copy())
         self._items.move_to_end(session_id)
         while len(self._items) > self.max_sessions:
             self._items.popitem(last=False)
@@ -35,11 +31,6 @@ class Tails:
         if item is None or item[0] != int(seq) - 1 or len(item[1]) == 0:
             return None
         return item[1]
-
-    def margin(self, session_id: str, seq: int) -> float | None:
-        """The switch margin of the tournament that chose the chunk answered to ``seq - 1``, else None."""
-        item = self._items.get(session_id)
-        return item[2] if item is not None and item[0] == int(seq) - 1 else None
 
     def drop(self, session_id: str) -> None:
         self._items.pop(session_id, None)

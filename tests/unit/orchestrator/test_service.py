@@ -315,24 +315,6 @@ def test_carrying_sessions_keep_the_previous_tail_for_their_skipped_steps():
     run(main())
 
 
-def test_skip_margin_sessions_skip_after_a_tournament_the_base_draw_won():
-    async def main():
-        svc = service()
-        sid = (await svc.open_session({"task": "push", "skip_margin": 0.5}, "robot")).session_id
-        picks = [(await svc.step(sid, observation(i))).result for i in range(4)]
-        # every margin is below 0.5: a tournament, then a skip (no verdict after it), and so on
-        assert [r.selection for r in picks] == ["", "skipped", "", "skipped"]
-        assert picks[0].verdict is not None and picks[1].verdict is None
-        after_gap = await svc.step(sid, observation(6))  # observation 5 never came: no verdict known
-        assert after_gap.result.selection == ""
-        assert svc.resolve_options({"task": "push"}).skip_margin == 0.0
-        with pytest.raises(InvalidArgument) as e:
-            svc.resolve_options({"skip_margin": 0.7})
-        assert e.value.field == "options.skip_margin"
-
-    run(main())
-
-
 def test_trigger_k_is_a_session_option_capped_at_k():
     svc = service()
     assert svc.resolve_options({"task": "push"}).trigger_k == 0  # off unless asked

@@ -78,22 +78,6 @@ def test_a_flagged_step_with_trigger_k_runs_a_smaller_tournament():
     assert step(st, num_samples=4, num_candidates=4, skip_spread=99.0, trigger_k=1).selection == "skipped"
 
 
-def test_skip_margin_flags_the_re_plan_after_a_tournament_that_gained_little():
-    wm, critic = CountingWorldModel(), Critic()
-    st = Steerer(FixedPolicy([0.0, 0.5, -0.5, 0.3]), wm, critic)
-    res = step(st, num_samples=4, num_candidates=4)
-    assert res.verdict == res.switch_margin and res.switch_margin > 0.1  # 0.5 won clearly over 0.0
-    opts = StepOptions(num_samples=4, num_candidates=4, skip_margin=0.1)
-    quiet = asyncio.run(st.step(OBS, opts, previous_margin=0.05))
-    assert quiet.selection == "skipped" and quiet.verdict is None and wm.calls == 1  # no model call
-    for margin in (None, 0.1, 0.4):  # no verdict to go by (first step, after a skip), or not below
-        assert asyncio.run(st.step(OBS, opts, previous_margin=margin)).selection == ""
-    assert asyncio.run(st.step(OBS, opts.with_(skip_margin=0.0), previous_margin=0.0)).selection == ""
-    # under trigger_k the flagged step is reduced, and its own tournament gives the next one a verdict
-    reduced = asyncio.run(st.step(OBS, opts.with_(trigger_k=2), previous_margin=0.0))
-    assert reduced.selection == "reduced" and reduced.verdict is not None
-
-
 def test_diverse_candidates_are_steered_and_their_spread_reported():
     st = Steerer(FixedPolicy([0.0, 0.5, -0.5]), CountingWorldModel(), Critic())
     res = step(st, num_samples=3, num_candidates=3, skip_spread=0.01)

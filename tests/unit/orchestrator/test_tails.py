@@ -16,12 +16,3 @@ def test_the_tail_is_what_the_robot_did_not_execute_of_the_chunk_right_before():
     assert t.get("a", 5) is None and t.get("b", 1) is not None
     t.drop("b")
     assert t.get("b", 1) is None
-
-
-def test_a_tail_keeps_the_margin_of_the_tournament_that_chose_it():
-    t = Tails()
-    chunk = np.zeros((8, 2), np.float32)
-    t.put("a", 3, chunk, 4, margin=0.2)
-    assert t.margin("a", 4) == 0.2 and t.margin("a", 5) is None and t.margin("b", 4) is None
-    t.put("a", 4, chunk, 4)  # no tournament chose it (skipped, fallback)
-    assert t.margin("a", 5) is None
