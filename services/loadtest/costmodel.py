@@ -176,7 +176,7 @@ class CostModel:
         """
         if not 0.0 <= skip_share < 1.0:
             raise ValueError(f"skip_share must be in [0, 1), got {skip_share}")
-        if not (0.0 <= reduced_share <= 1.0 - skip_share and 0 <= reduced_k <= k):
+        if not (0.0 <= reduced_share <= 1.0 - skip_share + 1e-9 and 0 <= reduced_k <= k):
             raise ValueError(
                 f"reduced_share must be in [0, 1 - skip_share] and reduced_k in [0, K], got "
                 f"{reduced_share}, {reduced_k}"
@@ -195,7 +195,7 @@ class CostModel:
             / (k * self.gpus_per_video * self.video_s)
             * mean_cycle
             / (1.0 - s)
-            / videos,
+            / max(videos, 1e-9),
             "critic": self.critic_max_batch
             / self.critic_s(self.critic_max_batch)
             * mean_cycle

@@ -16,8 +16,9 @@ robocritic_step_stage_seconds               histogram ``stage``: policy, fps, wo
 robocritic_steps_total                      counter   ``result``: steered, fallback, base (steering off)
 robocritic_fallbacks_total                  counter   ``reason``: world_model_deadline, world_model_shed, critic_error, ...
 robocritic_selections_total                 counter   ``selection``: steered steps not from the full
-                                                      tournament: skipped (adaptive trigger), partial
-                                                      (anytime), kept_base (conservative switch)
+                                                      tournament: skipped (adaptive trigger), reduced
+                                                      (trigger_k), partial (anytime), kept_base
+                                                      (conservative switch)
 robocritic_speculation_total                counter   ``result``: pipelined steering's hit, miss, none
 robocritic_speculation_saved_seconds        histogram a hit's plan time the robot did not wait for
 robocritic_dropped_observations_total       counter   stale streamed observations skipped unplanned
