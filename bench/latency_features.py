@@ -98,11 +98,13 @@ def arms(
                 raise SystemExit(f"latency_features: --arms {name!r}: skip@SPREAD, a number") from None
         if extras and name in table and head == "skip":
             steering, opts = table[name]
-            more = {"skip_carry": True} if "carry" in extras else {}
-            for e in extras:  # +kM: what the trigger flags runs a tournament among M (trigger_k)
-                if e[:1] == "k" and e[1:].isdigit():
+            more: dict[str, Any] = {}
+            for e in extras:  # +carry: skip_carry; +kM: what the trigger flags runs a tournament among M
+                if e == "carry":
+                    more["skip_carry"] = True
+                elif e[:1] == "k" and e[1:].isdigit():
                     more["trigger_k"] = int(e[1:])
-                elif e != "carry":
+                else:
                     raise SystemExit(f"latency_features: --arms {full!r}: +carry or +kM after a skip arm")
             table[full] = (steering, {**opts, **more})
     unknown = [n for n in names if n not in table]
@@ -300,7 +302,8 @@ def main(argv: list[str] | None = None) -> int:
             range(args.first_seed, args.first_seed + args.seeds),
         )
         for name, (steering, opts) in chosen.items():
-            per_task = opts.get("skip_spread_tasks")
+            opts = dict(opts)
+            per_task = opts.pop("skip_spread_tasks", None)
             if per_task is None:
                 spec = RunSpec(
                     steering=steering, options={"execute_steps": st.execute_steps, **opts}, **common
@@ -310,9 +313,11 @@ def main(argv: list[str] | None = None) -> int:
             # Each task's sessions ask for its threshold, as steering.skip_spread_tasks would give them.
             results[name] = []
             for task in args.tasks:
-                threshold = {"skip_spread": float(per_task.get(task, 0.0))}
+                threshold = {"skip_spread": float(per_task.get(task, 0.0))}  # with the arm's +extras
                 spec = RunSpec(
-                    steering=steering, options={"execute_steps": st.execute_steps, **threshold}, **common
+                    steering=steering,
+                    options={"execute_steps": st.execute_steps, **opts, **threshold},
+                    **common,
                 )
                 results[name] += run_jobs(spec, [j for j in jobs if j.task == task], args.robots, desc=name)
     finally:

@@ -16,6 +16,7 @@ import numpy as np
 
 from services.common.types import Observation
 from services.experiments.records import steering_record
+from services.orchestrator.choice import wants_tail
 from services.orchestrator.selection import dimension_weights, farthest_point_sample
 from services.orchestrator.steerer import Steerer, StepOptions
 from services.sim.rollout import ROBOT_SENDS, pixels_only
@@ -104,8 +105,7 @@ class SteeredSelector:
         sent = pixels_only(obs) if self.robot == "pixels" else obs
         opt = self.steerer.options
         res = self._loop.run_until_complete(self.steerer.step(sent, previous=self._tail))
-        uses_tail = opt.seam != "off" or opt.skip_carry
-        self._tail = res.actions[res.execute_steps :] if uses_tail else None
+        self._tail = res.actions[res.execute_steps :] if wants_tail(opt.seam, opt.skip_carry) else None
         k = opt.num_candidates
         record: dict[str, np.ndarray] = {
             "chosen": np.int32(res.chosen_index),

@@ -42,6 +42,12 @@ def seam_distances(candidates: np.ndarray, tail: np.ndarray | None, weights: np.
     return np.sqrt(np.mean(diff * diff, axis=(1, 2)))
 
 
+def wants_tail(seam: str, skip_carry: bool) -> bool:
+    """Whether a step with these options reads the previous chunk's unexecuted tail (the seam term, a
+    carried skip): the one rule for the service's and the in-process selector's tail keeping."""
+    return seam != "off" or skip_carry
+
+
 def carried(candidates: np.ndarray, tail: np.ndarray | None, weights: np.ndarray) -> int:
     """The candidate that continues the previous chunk (the smallest seam distance to its unexecuted
     ``tail``; the lowest index on ties): a skipped step's pick under ``skip_carry``. 0 without a tail."""

@@ -44,23 +44,16 @@ class SessionLimitsInfo:
         )
 
 
-def _positive_int(req: Mapping[str, Any], name: str) -> int | None:
+def _int_at_least(req: Mapping[str, Any], name: str, lo: int = 1) -> int | None:
+    """An integer >= ``lo``, or None when unset."""
     if name not in req:
         return None
     v = req[name]
     if isinstance(v, bool) or not isinstance(v, int):
         raise InvalidArgument(f"options.{name}", f"must be an integer, got {v!r}")
-    if v < 1:
-        raise InvalidArgument(f"options.{name}", f"must be >= 1, got {v}")
+    if v < lo:
+        raise InvalidArgument(f"options.{name}", f"must be >= {lo}, got {v}")
     return v
-
-
-def _count(req: Mapping[str, Any], name: str, default: int) -> int:
-    """An integer >= 0, or ``default`` when unset."""
-    v = req.get(name, default)
-    if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-        raise InvalidArgument(f"options.{name}", f"must be an integer >= 0, got {v!r}")
-    return int(v)
 
 
 def resolve_options(
@@ -81,8 +74,9 @@ def resolve_options(
     for name in ("steering", "debias", "anytime", "speculate", "skip_carry"):
         if name in req and not isinstance(req[name], bool):
             raise InvalidArgument(f"options.{name}", f"must be a boolean, got {req[name]!r}")
-    n_req, k_req = _positive_int(req, "num_samples"), _positive_int(req, "num_candidates")
-    e_req = _positive_int(req, "execute_steps")
+    n_req, k_req = _int_at_least(req, "num_samples"), _int_at_least(req, "num_candidates")
+    e_req = _int_at_least(req, "execute_steps")
+    t_req = _int_at_least(req, "trigger_k", 0)
     n_asked = n_req if n_req is not None else s.num_samples
     if k_req is not None and k_req > n_asked:
         raise InvalidArgument("options.num_candidates", f"K={k_req} exceeds num_samples N={n_asked}")
@@ -125,7 +119,7 @@ def resolve_options(
         speculate=bool(req.get("speculate", s.speculate)),
         skip_score=skip_score,
         skip_carry=bool(req.get("skip_carry", s.skip_carry)),
-        trigger_k=min(_count(req, "trigger_k", s.trigger_k), int(k)),
+        trigger_k=min(t_req if t_req is not None else s.trigger_k, int(k)),
     )
 
 

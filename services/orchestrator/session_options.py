@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 from services.common.settings import SteeringSettings
+from services.orchestrator.choice import wants_tail
 
 _STEERING = SteeringSettings()  # the option defaults are the steering section's
 
@@ -41,7 +42,7 @@ class SessionOptions:
     @property
     def uses_tail(self) -> bool:
         """Its steps need the previous chunk's unexecuted tail (seam term, carried skips)."""
-        return self.seam != "off" or self.skip_carry
+        return wants_tail(self.seam, self.skip_carry)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

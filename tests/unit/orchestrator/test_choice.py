@@ -11,6 +11,7 @@ from services.orchestrator.choice import (
     seam_distances,
     seam_winner,
     switch_margin,
+    wants_tail,
 )
 from services.orchestrator.selection import chunk_distances, dimension_weights, tournament
 
@@ -78,3 +79,8 @@ def test_a_carried_step_continues_the_previous_chunk():
     assert carried(c, np.full((3, 4), 0.2), W) == 2  # nearest the tail; the lowest index of equals
     assert carried(c, np.full((3, 4), 0.6), W) == 1
     assert carried(c, None, W) == 0 and carried(c, np.zeros((0, 4)), W) == 0  # no tail: candidate 0
+
+
+def test_the_tail_is_kept_for_the_seam_term_and_for_carried_skips_only():
+    assert not wants_tail("off", False)
+    assert wants_tail("tiebreak", False) and wants_tail("weight", False) and wants_tail("off", True)
