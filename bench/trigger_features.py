@@ -10,7 +10,8 @@ quantile of the signal, skipping the lowest), the report gives the expected epis
 the share of decisive re-plans skipped (and a PNG beside the JSON); the *oracle* row skips the re-plans that cost least, the floor
 no signal can beat, and *random* the cost of skipping blind. Given two or more reports, *learned* is a
 logistic model of P(decisive) on the candidates' features and the re-plan index, each report scored by
-the model fitted on the others.
+the model fitted on the others; ``--features`` names its inputs (the server's default set, or others such as
+``state[3]``, a value of the recorded proprio state, which a model file may name too).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))  # this checkout's services, whichever is installed
 
 from services.orchestrator.trigger import FEATURES as LEARNED_FEATURES  # noqa: E402
-from services.orchestrator.trigger import TriggerModel  # noqa: E402
+from services.orchestrator.trigger import TriggerModel, state_index  # noqa: E402
 
 # Each signal: lower = more skippable. The spreads are what the candidates show; "early" is the re-plan's
 # index (skipping the first re-plans), "gripper_open" the proprio gripper opening (Meta-World state[3]).
@@ -46,8 +47,8 @@ SIGNALS: dict[str, Any] = {
     "gripper_open": lambda r: -r["state"][3],
 }
 SHARES = (0.1, 0.2, 0.3, 0.4, 0.5)
-# The learned signal sees what any robot's trigger could (no task-specific state): the candidates and
-# the re-plan's index, LEARNED_FEATURES, the server's own (services/orchestrator/trigger.py).
+# The learned signal sees by default what any robot's trigger could (no task-specific state): the
+# candidates and the re-plan's index, LEARNED_FEATURES, the server's own (services/orchestrator/trigger.py).
 
 
 def logistic(x: np.ndarray, y: np.ndarray, l2: float = 1e-2, iters: int = 50) -> np.ndarray:
@@ -68,8 +69,13 @@ def logistic(x: np.ndarray, y: np.ndarray, l2: float = 1e-2, iters: int = 50) ->
     return w
 
 
-def _xy(rs: list[dict[str, Any]]) -> tuple[np.ndarray, np.ndarray]:
-    x = np.asarray([[r[f] for f in LEARNED_FEATURES] for r in rs], dtype=np.float64)
+def _value(r: dict[str, Any], name: str) -> float:
+    i = state_index(name)
+    return float(r[name] if i is None else r["state"][i])
+
+
+def _xy(rs: list[dict[str, Any]], names: tuple[str, ...]) -> tuple[np.ndarray, np.ndarray]:
+    x = np.asarray([[_value(r, f) for f in names] for r in rs], dtype=np.float64)
     return x, np.asarray([r["cost"] > 0 for r in rs], dtype=np.float64)
 
 
@@ -79,10 +85,12 @@ def _fit(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarr
     return mu, sd, logistic((x - mu) / sd, y)
 
 
-def fit_model(rs: list[dict[str, Any]], share: float, sources: list[str]) -> TriggerModel:
+def fit_model(
+    rs: list[dict[str, Any]], share: float, sources: list[str], names: tuple[str, ...] = LEARNED_FEATURES
+) -> TriggerModel:
     """The trigger model on all of ``rs``; its ``skip_score`` the P(decisive) below which ``share`` of
     these re-plans lie."""
-    x, y = _xy(rs)
+    x, y = _xy(rs, names)
     mu, sd, w = _fit(x, y)
     p = 1.0 / (1.0 + np.exp(-(((x - mu) / sd) @ w[:-1] + w[-1])))
     return TriggerModel(
@@ -92,16 +100,17 @@ def fit_model(rs: list[dict[str, Any]], share: float, sources: list[str]) -> Tri
         bias=float(w[-1]),
         skip_score=round(float(np.quantile(p, share)), 6),
         fit={"sources": sources, "replans": len(rs), "share": share, "decisive_share": float(y.mean())},
+        features=names,
     )
 
 
-def cross_fit(rs: list[dict[str, Any]]) -> None:
+def cross_fit(rs: list[dict[str, Any]], names: tuple[str, ...] = LEARNED_FEATURES) -> None:
     """Each report's re-plans get ``learned``, P(decisive) from a logistic model fitted on the *other*
     reports' re-plans (so no re-plan is scored by a model that saw it)."""
     sources = sorted({r["source"] for r in rs})
     if len(sources) < 2:
         return
-    x, y = _xy(rs)
+    x, y = _xy(rs, names)
     src = np.asarray([r["source"] for r in rs])
     for s_ in sources:
         train = src != s_
@@ -206,14 +215,27 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default="bench/results/trigger_features.json")
     p.add_argument("--fit-out", default="", help="also write the trigger model fitted on all the reports")
     p.add_argument("--fit-share", type=float, default=0.35, help="the share of re-plans its threshold skips")
+    p.add_argument(
+        "--features",
+        default=",".join(LEARNED_FEATURES),
+        help="the learned model's inputs, comma-separated: names of the server's set or state[i]",
+    )
     args = p.parse_args(argv)
     if not 0.0 < args.fit_share < 1.0:
         p.error("--fit-share must lie in (0, 1)")
+    names = tuple(f.strip() for f in args.features.split(","))
+    if len(set(names)) != len(names) or any(
+        f not in LEARNED_FEATURES and state_index(f) is None for f in names
+    ):
+        p.error(
+            f"--features: distinct names of {', '.join(LEARNED_FEATURES)} or state[i], got {args.features!r}"
+        )
     try:
         reports = [json.loads(Path(f).read_text()) for f in args.reports]
         rs = rows(reports)
-        cross_fit(rs)
-    except (OSError, ValueError, KeyError, TypeError) as exc:
+        _xy(rs, names)  # every re-plan has every feature (a report may predate one, or lack state[i])
+        cross_fit(rs, names)
+    except (OSError, ValueError, KeyError, TypeError, IndexError) as exc:
         print(f"trigger_features: cannot read the reports: {exc}", file=sys.stderr)
         return 2
     if not rs:
@@ -224,6 +246,7 @@ def main(argv: list[str] | None = None) -> int:
     report = {
         "command": "python " + " ".join(shlex.quote(a) for a in sys.argv),
         "sources": args.reports,
+        "learned_features": list(names),
         "all": analyse(rs, n_eps),
         "tasks": {
             t: analyse(
@@ -237,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
     Path(args.out).write_text(json.dumps(report, indent=1) + "\n")
     plot(report, Path(args.out).with_suffix(".png"))
     if args.fit_out:
-        model = fit_model(rs, args.fit_share, args.reports).to_dict()
+        model = fit_model(rs, args.fit_share, args.reports, names).to_dict()
         model["fit"]["command"] = report["command"]
         Path(args.fit_out).parent.mkdir(parents=True, exist_ok=True)
         Path(args.fit_out).write_text(json.dumps(model, indent=1) + "\n")

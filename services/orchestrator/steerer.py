@@ -58,7 +58,7 @@ from services.orchestrator.choice import (
 from services.orchestrator.pacing import Pacer
 from services.orchestrator.selection import TournamentResult, dimension_weights, farthest_point_sample, rank
 from services.orchestrator.step import StepFailed, StepOptions, StepResult
-from services.orchestrator.trigger import trigger_features
+from services.orchestrator.trigger import state_features, trigger_features
 
 
 class _Stage:
@@ -92,11 +92,15 @@ class Steerer:
     def _undecisive(
         obs: Observation, cands: np.ndarray, weights: np.ndarray, spread: float, opt: StepOptions
     ) -> bool:
-        """The learned trigger: its P(this re-plan decides the episode) is below the session's skip_score."""
+        """The learned trigger: its P(this re-plan decides the episode) is below the session's skip_score.
+        A robot whose state lacks a ``state[i]`` the model reads is never skipped by it."""
         if opt.trigger is None or opt.skip_score <= 0:
             return False
+        proprio = state_features(obs.state, opt.trigger.features)
+        if proprio is None:
+            return False
         feats = trigger_features(cands, weights, opt.execute_steps, obs.seq, opt.gripper_dims, spread)
-        return opt.trigger.p_decisive(feats) < opt.skip_score
+        return opt.trigger.p_decisive({**feats, **proprio}) < opt.skip_score
 
     async def step(
         self,

@@ -6,7 +6,9 @@ A re-plan is decisive when the choice among its K candidates changes the episode
 fits this model). The FPS spread alone ranks decisive re-plans well only up to a point: past ~30% of
 re-plans skipped it reaches the fine, slow motions (a grasp, a final push) whose candidates barely differ
 but decide the episode; the model weighs the spread of the executed part, the gripper's, and how far
-into the episode the re-plan is. Fitted on base-policy labels it does not help in the loop
+into the episode the re-plan is. A model may also name values of the robot's proprio state, ``state[i]``
+(the newest frame's i-th value: which phase of the task the robot is in, its gripper's opening, say),
+which only its robot's layout gives meaning to. Fitted on base-policy labels it does not help in the loop
 (docs/steering.md says why): a team fits it on labels from their own steered episodes.
 
 numpy only: no ray, grpc, fastapi or torch (tests/unit/orchestrator/test_purity.py enforces it).
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +28,27 @@ import numpy as np
 
 from services.orchestrator.choice import fps_spread
 
-FEATURES = ("spread", "spread_exec", "grip_spread", "replan")
+FEATURES = ("spread", "spread_exec", "grip_spread", "replan")  # the default set, from the candidates
+_STATE = re.compile(r"state\[(0|[1-9][0-9]{0,4})\]")
+
+
+def state_index(name: str) -> int | None:
+    """``i`` of a ``state[i]`` feature; None for any other name."""
+    m = _STATE.fullmatch(name)
+    return int(m.group(1)) if m else None
+
+
+def state_features(state: np.ndarray, names: Sequence[str]) -> dict[str, float] | None:
+    """The ``state[i]`` features among ``names``, from the newest frame of ``state`` (``[S]`` or
+    ``[T, S]``); None when the state has no index ``i`` (a robot of another layout)."""
+    idx = {n: i for n in names if (i := state_index(n)) is not None}
+    if not idx:
+        return {}
+    frame = np.asarray(state, dtype=np.float64)
+    frame = frame.reshape(-1) if frame.ndim < 2 else frame[-1]
+    if max(idx.values()) >= frame.shape[0]:
+        return None
+    return {n: float(frame[i]) for n, i in idx.items()}
 
 
 def trigger_features(
@@ -56,8 +79,9 @@ def trigger_features(
 
 @dataclass(frozen=True)
 class TriggerModel:
-    """``P(decisive) = sigmoid(bias + sum_i weights_i (x_i - mean_i) / scale_i)`` over :data:`FEATURES`;
-    ``skip_score``: the P below which its fit skips (the share of re-plans it chose, in ``fit``)."""
+    """``P(decisive) = sigmoid(bias + sum_i weights_i (x_i - mean_i) / scale_i)`` over its ``features``
+    (:data:`FEATURES` unless the file names others); ``skip_score``: the P below which its fit skips (the
+    share of re-plans it chose, in ``fit``)."""
 
     mean: tuple[float, ...]
     scale: tuple[float, ...]
@@ -65,17 +89,18 @@ class TriggerModel:
     bias: float
     skip_score: float
     fit: Mapping[str, Any]
+    features: tuple[str, ...] = FEATURES
 
     def p_decisive(self, features: Mapping[str, float]) -> float:
         z = self.bias + sum(
             w * (features[f] - m) / s
-            for f, m, s, w in zip(FEATURES, self.mean, self.scale, self.weights, strict=True)
+            for f, m, s, w in zip(self.features, self.mean, self.scale, self.weights, strict=True)
         )
         return 1.0 / (1.0 + math.exp(-max(-50.0, min(50.0, z))))
 
     def to_dict(self) -> dict[str, Any]:
         return {
-            "features": list(FEATURES),
+            "features": list(self.features),
             "mean": list(self.mean),
             "scale": list(self.scale),
             "weights": list(self.weights),
@@ -86,14 +111,23 @@ class TriggerModel:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> TriggerModel:
-        """Checked: the features must be :data:`FEATURES` in order, every number finite, scales > 0."""
-        if list(d.get("features", [])) != list(FEATURES):
-            raise ValueError(f"trigger model features must be {list(FEATURES)}, got {d.get('features')!r}")
+        """Checked: the features distinct names of :data:`FEATURES` or ``state[i]``, every number finite,
+        scales > 0."""
+        names = d.get("features")
+        if (
+            not isinstance(names, list)
+            or not names
+            or len(set(map(str, names))) != len(names)
+            or not all(isinstance(n, str) and (n in FEATURES or state_index(n) is not None) for n in names)
+        ):
+            raise ValueError(
+                f"trigger model features must be distinct names of {list(FEATURES)} or state[i], got {names!r}"
+            )
         vecs = {}
         for name in ("mean", "scale", "weights"):
             v = d.get(name)
-            if not isinstance(v, list) or len(v) != len(FEATURES):
-                raise ValueError(f"trigger model {name} must be a list of {len(FEATURES)} numbers")
+            if not isinstance(v, list) or len(v) != len(names):
+                raise ValueError(f"trigger model {name} must be a list of {len(names)} numbers")
             vecs[name] = tuple(_finite(x, name) for x in v)
         if min(vecs["scale"]) <= 0:
             raise ValueError("trigger model scale must be > 0")
@@ -108,6 +142,7 @@ class TriggerModel:
             _finite(d.get("bias"), "bias"),
             skip,
             dict(fit) if isinstance(fit, Mapping) else {},
+            tuple(names),
         )
 
     @classmethod

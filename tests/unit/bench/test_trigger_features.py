@@ -6,12 +6,15 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 REPO = Path(__file__).resolve().parents[3]
 sys.path.insert(0, str(REPO / "bench"))
 
 import replan_value  # noqa: E402
 import trigger_features  # noqa: E402
+
+from services.orchestrator.trigger import TriggerModel  # noqa: E402
 
 
 def _replan(i, spread, outcomes, grip=0.0, opening=1.0):
@@ -95,3 +98,35 @@ def test_logistic_recovers_a_separating_direction():
     x = np.linspace(-2, 2, 200)[:, None]
     w = trigger_features.logistic(np.hstack([x, np.zeros_like(x)]), (x[:, 0] > 0).astype(float))
     assert w[0] > 1.0 and abs(w[1]) < 1e-6
+
+
+def test_the_learned_model_may_read_a_proprio_state_value_and_its_file_names_it(tmp_path, capsys):
+    # Decisive exactly when the gripper is open (state[3] = 1): no candidate feature tells it apart.
+    def report(n0):
+        reps = [_replan(i, 3.0, [True, False, False, False, False] if i % 2 else [True] * 5,
+                        opening=float(i % 2)) for i in range(n0, n0 + 20)]  # fmt: skip
+        return {"episodes": [{"task": "t", "replans": reps}]}
+
+    srcs = []
+    for j, n0 in enumerate((0, 20)):
+        srcs.append(tmp_path / f"rv{j}.json")
+        srcs[-1].write_text(json.dumps(report(n0)))
+    out, model = tmp_path / "tf.json", tmp_path / "trigger.json"
+    args = [*map(str, srcs), "--out", str(out), "--fit-out", str(model), "--fit-share", "0.5"]
+    assert trigger_features.main([*args, "--features", "spread,state[3]"]) == 0
+    rep = json.loads(out.read_text())
+    assert rep["learned_features"] == ["spread", "state[3]"]
+    assert rep["all"]["learned"]["0.5"]["lost_per_100_episodes"] == 0.0  # skips the closed ones only
+    m = TriggerModel.load(model)
+    assert m.features == ("spread", "state[3]")
+    assert (
+        m.p_decisive({"spread": 3.0, "state[3]": 0.0})
+        < m.skip_score
+        < m.p_decisive({"spread": 3.0, "state[3]": 1.0})
+    )
+    for bad in ("spread,state[x]", "spread,spread", "gripper"):
+        with pytest.raises(SystemExit):
+            trigger_features.main([*args, "--features", bad])
+    assert "--features" in capsys.readouterr().err
+    assert trigger_features.main([*args, "--features", "state[9]"]) == 2  # the states have 4 values
+    assert "cannot read" in capsys.readouterr().err

@@ -9,7 +9,7 @@ import pytest
 
 from services.common.types import Observation
 from services.orchestrator.steerer import Steerer, StepOptions
-from services.orchestrator.trigger import FEATURES, TriggerModel, trigger_features
+from services.orchestrator.trigger import FEATURES, TriggerModel, state_features, trigger_features
 from tests.unit.orchestrator.fakes import CountingWorldModel, FixedPolicy
 from tests.unit.orchestrator.fakes import SigmoidCritic as Critic
 
@@ -76,3 +76,48 @@ def test_the_steerer_skips_a_replan_the_model_calls_undecisive_and_steers_the_re
     assert early.selection == "" and wm.calls == 1 and early.candidates[early.chosen_index, 0, 0] == 0.5
     assert at(4, dataclasses.replace(opts, skip_score=0.0)).selection == ""  # the session turned it off
     assert at(4, dataclasses.replace(opts, trigger=None)).selection == ""  # no model: never skips
+
+
+def gripper_model(skip_score=0.5):
+    """P(decisive) = sigmoid(4 (state[3] - 0.5)): an open gripper (1) decisive, a closed one (0) not."""
+    return TriggerModel(
+        mean=(0.5,), scale=(1.0,), weights=(4.0,), bias=0.0, skip_score=skip_score, fit={},
+        features=("state[3]",),
+    )  # fmt: skip
+
+
+def test_a_model_may_read_the_robots_proprio_state_and_skips_by_it():
+    m = gripper_model()
+    assert state_features(np.arange(5.0), m.features) == {"state[3]": 3.0}
+    assert state_features(np.array([[9.0] * 5, [0, 0, 0, 0.25, 0]]), m.features) == {"state[3]": 0.25}
+    assert state_features(np.zeros(3), m.features) is None  # the robot's state has no index 3
+    assert state_features(np.zeros(3), FEATURES) == {}
+    wm, critic = CountingWorldModel(), Critic()
+    st = Steerer(FixedPolicy([0.0, 0.5, -0.5]), wm, critic)
+    opts = StepOptions(num_samples=3, num_candidates=3, trigger=m, skip_score=0.5)
+
+    def with_gripper(opening, dims=39):
+        state = np.zeros((2, dims), np.float32)
+        state[-1, 3 % dims] = opening
+        return asyncio.run(st.step(Observation(task="push", state=state, seq=1), opts))
+
+    closed = with_gripper(0.0)
+    assert closed.selection == "skipped" and wm.calls == 0
+    assert with_gripper(1.0).selection == "" and wm.calls == 1
+    assert with_gripper(0.0, dims=3).selection == "" and wm.calls == 2  # unknown: never skipped by it
+
+
+def test_a_models_feature_names_are_checked(tmp_path):
+    good = gripper_model().to_dict()
+    path = tmp_path / "trigger.json"
+    path.write_text(json.dumps(good))
+    assert TriggerModel.load(path) == gripper_model()
+    for names in ([], ["state[-1]"], ["state[01]"], ["gripper"], ["state[3]", "state[3]"], "state[3]"):
+        n = len(names) if isinstance(names, list) else 1
+        path.write_text(json.dumps({**good, "features": names, "mean": [0.0] * n, "scale": [1.0] * n,
+                                    "weights": [0.0] * n}))  # fmt: skip
+        with pytest.raises(ValueError, match=r"steering.skip_model .*features"):
+            TriggerModel.load(path)
+    path.write_text(json.dumps({**good, "features": ["spread", "state[3]"]}))  # one weight for two
+    with pytest.raises(ValueError, match="mean must be a list of 2 numbers"):
+        TriggerModel.load(path)
