@@ -184,21 +184,26 @@ def plot(report: dict[str, Any], path: Path) -> None:
     a = report["all"]
     fig, ax = plt.subplots(figsize=(7.5, 4.5))
     x = [100 * s for s in SHARES]
-    for name in [s for s in (*SIGNALS, "oracle", "random") if s in a]:
+    colours = plt.get_cmap("tab20").colors  # more signals than tab10 has colours
+    for i, name in enumerate([s for s in (*SIGNALS, "oracle", "random") if s in a]):
         ys = [a[name][f"{s:.1f}"] for s in SHARES]
         ax.errorbar(
             x,
             [y["lost_per_100_episodes"] for y in ys],
             yerr=[y["lost_se"] for y in ys],
-            marker="o",
+            marker="osD^v<>pPX*h"[i % 12],
+            color=colours[(2 * i) % 20 + (2 * i) // 20],
             capsize=3,
-            label=name,
+            label=f"learned, cross-fitted ({', '.join(report['learned_features'])})"
+            if name == "learned"
+            else name,
             linestyle="--" if name in ("oracle", "random") else "-",
         )
     ax.set_xlabel("re-plans skipped (%), the lowest of each signal first")
     ax.set_ylabel("expected episodes lost per 100")
     ax.set_title(
-        f"What the adaptive trigger's signal costs: {a['episodes']} base episodes, {a['replans']} re-plans\n"
+        f"What the adaptive trigger's signal costs: {a['episodes']} {report['prefix']} episodes, "
+        f"{a['replans']} re-plans\n"
         "(error bars: bootstrap SE over episodes; n = all re-plans at every point)",
         fontsize=10,
     )
@@ -247,6 +252,8 @@ def main(argv: list[str] | None = None) -> int:
         "command": "python " + " ".join(shlex.quote(a) for a in sys.argv),
         "sources": args.reports,
         "learned_features": list(names),
+        # what chose before each forced re-plan (bench/replan_value.py --prefix): base, steered or both
+        "prefix": "+".join(sorted({str(rep.get("prefix", "base")) for rep in reports})),
         "all": analyse(rs, n_eps),
         "tasks": {
             t: analyse(
