@@ -8,8 +8,8 @@ re-plans skipped it reaches the fine, slow motions (a grasp, a final push) whose
 but decide the episode; the model weighs the spread of the executed part, the gripper's, and how far
 into the episode the re-plan is. A model may also name values of the robot's proprio state, ``state[i]``
 (the newest frame's i-th value: which phase of the task the robot is in, its gripper's opening, say),
-which only its robot's layout gives meaning to. Fitted on base-policy labels it does not help in the loop
-(docs/steering.md says why): a team fits it on labels from their own steered episodes.
+which only its robot's layout gives meaning to. A team fits it on labels from their own steered episodes
+(``bench/replan_value.py --prefix steered``); docs/steering.md has what each fit did in the loop.
 
 numpy only: no ray, grpc, fastapi or torch (tests/unit/orchestrator/test_purity.py enforces it).
 """
