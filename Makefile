@@ -31,9 +31,11 @@ venv: $(STAMP)
 system:
 	bash scripts/install_system_deps.sh
 
+# PYTHONFAULTHANDLER: a crash after the last test (one CI run segfaulted at interpreter exit with all 896
+# passed) prints every thread's stack instead of only "Error 139".
 test: venv system lint
 	$(PY) -m services.common.pb.generate --check
-	bash scripts/with_redis.sh $(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
+	PYTHONFAULTHANDLER=1 bash scripts/with_redis.sh $(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
 
 test-slow: venv system
 	bash scripts/with_redis.sh $(PY) -m pytest -m "slow" $(PYTEST_ARGS)
