@@ -185,22 +185,17 @@ class CostModel:
         cycle = budget_s + self.think_s
         mean_cycle = (1.0 - s) * cycle + s * self.think_s  # per step, skipped or steered
         lone = self.lone_step_s(k)
-        # per steered step, relative to a full one: videos, and the critic's pairs
-        videos = ((1.0 - s - r) * k + r * reduced_k) / ((1.0 - s) * k)
-        pairs = ((1.0 - s - r) * k * (k - 1) + r * reduced_k * (reduced_k - 1)) / (
-            (1.0 - s) * max(k * (k - 1), 1)
-        )
+        # What one step costs on average, skipped ones included: videos, and the critic's work in full
+        # tournaments (a reduced one asks reduced_k (reduced_k - 1) of the K (K - 1) pair queries).
+        full = 1.0 - s - r
+        videos = full * k + r * reduced_k
+        tournaments = full + r * reduced_k * (reduced_k - 1) / max(k * (k - 1), 1)
         bounds = {
-            "world_model": self.gpus
-            / (k * self.gpus_per_video * self.video_s)
-            * mean_cycle
-            / (1.0 - s)
-            / max(videos, 1e-9),
+            "world_model": self.gpus / (self.gpus_per_video * self.video_s) * mean_cycle / max(videos, 1e-9),
             "critic": self.critic_max_batch
             / self.critic_s(self.critic_max_batch)
             * mean_cycle
-            / (1.0 - s)
-            / max(pairs, 1e-9),
+            / max(tournaments, 1e-9),
             "policy": self.policy_max_batch / self.policy_s(self.policy_max_batch) * mean_cycle,
         }
         limit = min(bounds, key=bounds.get)

@@ -58,7 +58,6 @@ from services.orchestrator.choice import (
 from services.orchestrator.pacing import Pacer
 from services.orchestrator.selection import TournamentResult, dimension_weights, farthest_point_sample, rank
 from services.orchestrator.step import StepFailed, StepOptions, StepResult
-from services.orchestrator.trigger import state_features, trigger_features
 
 
 class _Stage:
@@ -87,20 +86,6 @@ class Steerer:
         # so a step admitted at the edge of its deadline still leaves the critic its time.
         self._critic_s = self._critic_dev_s = 0.0
         self._pacer = Pacer(self.options.pace_window)
-
-    @staticmethod
-    def _undecisive(
-        obs: Observation, cands: np.ndarray, weights: np.ndarray, spread: float, opt: StepOptions
-    ) -> bool:
-        """The learned trigger: its P(this re-plan decides the episode) is below the session's skip_score.
-        A robot whose state lacks a ``state[i]`` the model reads is never skipped by it."""
-        if opt.trigger is None or opt.skip_score <= 0:
-            return False
-        proprio = state_features(obs.state, opt.trigger.features)
-        if proprio is None:
-            return False
-        feats = trigger_features(cands, weights, opt.execute_steps, obs.seq, opt.gripper_dims, spread)
-        return opt.trigger.p_decisive({**feats, **proprio}) < opt.skip_score
 
     async def step(
         self,
@@ -147,7 +132,12 @@ class Steerer:
         # A step the trigger flags with trigger_k >= 2 is "reduced" instead: a tournament among FPS's first
         # trigger_k picks (candidate 0 and the farthest from it, ...), fewer videos and critic pairs.
         used = len(cands)
-        if spread < opt.skip_spread or self._undecisive(obs, cands, weights, spread, opt):
+        if spread < opt.skip_spread or (
+            opt.trigger is not None
+            and opt.trigger.undecisive(
+                obs, cands, weights, opt.execute_steps, opt.gripper_dims, spread, opt.skip_score
+            )
+        ):
             if opt.trigger_k < 2:
                 pick = carried(cands, previous, weights) if opt.skip_carry else 0
                 return self._finish(

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from services.common.types import Observation
 from services.orchestrator.choice import fps_spread
 
 FEATURES = ("spread", "spread_exec", "grip_spread", "replan")  # the default set, from the candidates
@@ -97,6 +98,24 @@ class TriggerModel:
             for f, m, s, w in zip(self.features, self.mean, self.scale, self.weights, strict=True)
         )
         return 1.0 / (1.0 + math.exp(-max(-50.0, min(50.0, z))))
+
+    def undecisive(
+        self,
+        obs: Observation,
+        candidates: np.ndarray,
+        weights: np.ndarray,
+        execute_steps: int,
+        gripper_dims: Sequence[int],
+        spread: float,
+        skip_score: float,
+    ) -> bool:
+        """Whether the step may skip: P(this re-plan decides the episode) below ``skip_score`` (0: never).
+        A robot whose state lacks a ``state[i]`` this model reads is never skipped by it."""
+        proprio = state_features(obs.state, self.features)
+        if skip_score <= 0 or proprio is None:
+            return False
+        feats = trigger_features(candidates, weights, execute_steps, obs.seq, gripper_dims, spread)
+        return self.p_decisive({**feats, **proprio}) < skip_score
 
     def to_dict(self) -> dict[str, Any]:
         return {
