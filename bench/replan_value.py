@@ -121,7 +121,7 @@ def features(
     """What a trigger can compute from the K candidates ``[K, H, D]`` (and the N ``samples`` they were
     kept from) before calling any model."""
     from services.orchestrator.selection import chunk_distances
-    from services.orchestrator.trigger import trigger_features
+    from services.orchestrator.trigger import draw_features, trigger_features
 
     # The learned trigger's own features (services/orchestrator/trigger.py), so a model fitted on these
     # reports sees in the server what it saw here.
@@ -134,7 +134,12 @@ def features(
     extra = {}
     if samples is not None:  # robust dispersion of the whole draw: the diameter FPS finds is its extremes
         n_d = chunk_distances(samples, weights)[np.triu_indices(len(samples), 1)]
-        extra = {"n_p50": round(float(np.median(n_d)), 4), "n_p90": round(float(np.percentile(n_d, 90)), 4)}
+        extra = {
+            "n_p50": round(
+                draw_features(samples, weights)["n_p50"], 4
+            ),  # the server's, for a model naming it
+            "n_p90": round(float(np.percentile(n_d, 90)), 4),
+        }
     return {
         "spread_mean": round(float(k_d.mean()), 4),
         **extra,

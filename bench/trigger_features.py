@@ -29,7 +29,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))  # this checkout's services, whichever is installed
 
 from services.orchestrator.trigger import FEATURES as LEARNED_FEATURES  # noqa: E402
-from services.orchestrator.trigger import TriggerModel, state_index  # noqa: E402
+from services.orchestrator.trigger import TriggerModel, known_feature, state_index  # noqa: E402
 
 # Each signal: lower = more skippable. The spreads are what the candidates show; "early" is the re-plan's
 # index (skipping the first re-plans), "gripper_open" the proprio gripper opening (Meta-World state[3]).
@@ -229,11 +229,10 @@ def main(argv: list[str] | None = None) -> int:
     if not 0.0 < args.fit_share < 1.0:
         p.error("--fit-share must lie in (0, 1)")
     names = tuple(f.strip() for f in args.features.split(","))
-    if len(set(names)) != len(names) or any(
-        f not in LEARNED_FEATURES and state_index(f) is None for f in names
-    ):
+    if len(set(names)) != len(names) or not all(known_feature(f) for f in names):
         p.error(
-            f"--features: distinct names of {', '.join(LEARNED_FEATURES)} or state[i], got {args.features!r}"
+            f"--features: distinct names of {', '.join(LEARNED_FEATURES)}, n_p50 or state[i],"
+            f" got {args.features!r}"
         )
     try:
         reports = [json.loads(Path(f).read_text()) for f in args.reports]

@@ -135,7 +135,7 @@ class Steerer:
         if spread < opt.skip_spread or (
             opt.trigger is not None
             and opt.trigger.undecisive(
-                obs, cands, weights, opt.execute_steps, opt.gripper_dims, spread, opt.skip_score
+                obs, samples, cands, weights, opt.execute_steps, opt.gripper_dims, spread, opt.skip_score
             )
         ):
             if opt.trigger_k < 2:

@@ -6,7 +6,8 @@ A re-plan is decisive when the choice among its K candidates changes the episode
 fits this model). The FPS spread alone ranks decisive re-plans well only up to a point: past ~30% of
 re-plans skipped it reaches the fine, slow motions (a grasp, a final push) whose candidates barely differ
 but decide the episode; the model weighs the spread of the executed part, the gripper's, and how far
-into the episode the re-plan is. A model may also name values of the robot's proprio state, ``state[i]``
+into the episode the re-plan is. A model may also name the policy's whole draw's dispersion
+(``n_p50``) and values of the robot's proprio state, ``state[i]``
 (the newest frame's i-th value: which phase of the task the robot is in, its gripper's opening, say),
 which only its robot's layout gives meaning to. A team fits it on labels from their own steered episodes
 (``bench/replan_value.py --prefix steered``); docs/steering.md has what each fit did in the loop.
@@ -28,8 +29,11 @@ import numpy as np
 
 from services.common.types import Observation
 from services.orchestrator.choice import fps_spread
+from services.orchestrator.selection import chunk_distances
 
 FEATURES = ("spread", "spread_exec", "grip_spread", "replan")  # the default set, from the candidates
+# Also known: the N draws' median pairwise distance (computed only for a model that names it: N^2 / 2).
+DRAW_FEATURES = ("n_p50",)
 _STATE = re.compile(r"state\[(0|[1-9][0-9]{0,4})\]")
 
 
@@ -37,6 +41,11 @@ def state_index(name: str) -> int | None:
     """``i`` of a ``state[i]`` feature; None for any other name."""
     m = _STATE.fullmatch(name)
     return int(m.group(1)) if m else None
+
+
+def known_feature(name: str) -> bool:
+    """A name a trigger model may read: the candidates', the draw's, or ``state[i]``."""
+    return name in FEATURES or name in DRAW_FEATURES or state_index(name) is not None
 
 
 def state_features(state: np.ndarray, names: Sequence[str]) -> dict[str, float] | None:
@@ -50,6 +59,16 @@ def state_features(state: np.ndarray, names: Sequence[str]) -> dict[str, float] 
     if max(idx.values()) >= frame.shape[0]:
         return None
     return {n: float(frame[i]) for n, i in idx.items()}
+
+
+def draw_features(samples: np.ndarray, weights: np.ndarray) -> dict[str, float]:
+    """``n_p50``: the median pairwise distance of the policy's N draws ``[N, H, D]``, in the spread's metric.
+    FPS's spread is the draw's extremes; the median is how much the policy is unsure as a whole (0 for one
+    draw)."""
+    if len(samples) < 2:
+        return {"n_p50": 0.0}
+    d = chunk_distances(samples, weights)
+    return {"n_p50": float(np.median(d[np.triu_indices(len(samples), 1)]))}
 
 
 def trigger_features(
@@ -102,6 +121,7 @@ class TriggerModel:
     def undecisive(
         self,
         obs: Observation,
+        samples: np.ndarray,
         candidates: np.ndarray,
         weights: np.ndarray,
         execute_steps: int,
@@ -115,6 +135,8 @@ class TriggerModel:
         if skip_score <= 0 or proprio is None:
             return False
         feats = trigger_features(candidates, weights, execute_steps, obs.seq, gripper_dims, spread)
+        if any(f in DRAW_FEATURES for f in self.features):
+            feats.update(draw_features(samples, weights))
         return self.p_decisive({**feats, **proprio}) < skip_score
 
     def to_dict(self) -> dict[str, Any]:
@@ -130,17 +152,17 @@ class TriggerModel:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> TriggerModel:
-        """Checked: the features distinct names of :data:`FEATURES` or ``state[i]``, every number finite,
-        scales > 0."""
+        """Checked: the features distinct names :func:`known_feature` knows, every number finite, scales > 0."""
         names = d.get("features")
         if (
             not isinstance(names, list)
             or not names
             or len(set(map(str, names))) != len(names)
-            or not all(isinstance(n, str) and (n in FEATURES or state_index(n) is not None) for n in names)
+            or not all(isinstance(n, str) and known_feature(n) for n in names)
         ):
             raise ValueError(
-                f"trigger model features must be distinct names of {list(FEATURES)} or state[i], got {names!r}"
+                f"trigger model features must be distinct names of {list(FEATURES + DRAW_FEATURES)} or state[i],"
+                f" got {names!r}"
             )
         vecs = {}
         for name in ("mean", "scale", "weights"):

@@ -9,7 +9,13 @@ import pytest
 
 from services.common.types import Observation
 from services.orchestrator.steerer import Steerer, StepOptions
-from services.orchestrator.trigger import FEATURES, TriggerModel, state_features, trigger_features
+from services.orchestrator.trigger import (
+    FEATURES,
+    TriggerModel,
+    draw_features,
+    state_features,
+    trigger_features,
+)
 from tests.unit.orchestrator.fakes import CountingWorldModel, FixedPolicy
 from tests.unit.orchestrator.fakes import SigmoidCritic as Critic
 
@@ -121,3 +127,23 @@ def test_a_models_feature_names_are_checked(tmp_path):
     path.write_text(json.dumps({**good, "features": ["spread", "state[3]"]}))  # one weight for two
     with pytest.raises(ValueError, match="mean must be a list of 2 numbers"):
         TriggerModel.load(path)
+
+
+def test_a_model_may_read_the_whole_draws_dispersion_computed_only_when_named():
+    one = np.zeros((1, 4, 4))
+    assert draw_features(one, W) == {"n_p50": 0.0}
+    draw = np.zeros((3, 4, 4))
+    draw[1] += 1.0  # distances: 0-1 sqrt(4 * 3.25), 0-2 0, 1-2 sqrt(4 * 3.25): median sqrt(13)
+    assert draw_features(draw, W)["n_p50"] == pytest.approx(np.sqrt(13.0))
+    m = TriggerModel(
+        mean=(1.0,), scale=(1.0,), weights=(4.0,), bias=0.0, skip_score=0.5, fit={}, features=("n_p50",)
+    )  # P(decisive) = sigmoid(4 (n_p50 - 1))
+    wm, critic = CountingWorldModel(), Critic()
+    obs = Observation(task="push", state=np.zeros((2, 39), np.float32), seq=1)
+    opts = StepOptions(num_samples=5, num_candidates=2, trigger=m, skip_score=0.5)
+    # FPS keeps 0 and the far one: the candidates' spread is the same, the draws' median is not
+    tight = asyncio.run(Steerer(FixedPolicy([0.0, 0.0, 0.0, 0.0, 0.9]), wm, critic).step(obs, opts))
+    assert tight.selection == "skipped" and wm.calls == 0
+    loose = asyncio.run(Steerer(FixedPolicy([0.0, 0.9, -0.9, 0.9, -0.9]), wm, critic).step(obs, opts))
+    assert loose.selection == "" and wm.calls == 1
+    assert TriggerModel.from_dict(m.to_dict()) == m
