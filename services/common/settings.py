@@ -54,8 +54,9 @@ class SteeringSettings(_Section):
     # episodes by bench/skip_spread_tasks.py.
     skip_spread_tasks: dict[str, float] = Field(default_factory=dict)
     # Learned trigger (services/orchestrator/trigger.py): a model of P(the re-plan is decisive) from the
-    # candidates, the re-plan's index and proprio state values (a JSON bench/trigger_features.py --fit-out
-    # writes; services/assets/trigger_gripper.json reads Meta-World's gripper opening); a session
+    # candidates, the policy's whole draw, the re-plan's index and proprio state values (a JSON
+    # bench/trigger_features.py --fit-out writes; services/assets/trigger_draw_gripper.json and
+    # trigger_gripper.json read Meta-World's gripper opening); a session
     # with skip_score > 0 skips when P < skip_score (the model's own fitted threshold is in its file).
     skip_model: str = ""
     skip_score: float = Field(0.0, ge=0, le=1)
