@@ -134,12 +134,8 @@ def features(
     extra = {}
     if samples is not None:  # robust dispersion of the whole draw: the diameter FPS finds is its extremes
         n_d = chunk_distances(samples, weights)[np.triu_indices(len(samples), 1)]
-        extra = {
-            "n_p50": round(
-                draw_features(samples, weights)["n_p50"], 4
-            ),  # the server's, for a model naming it
-            "n_p90": round(float(np.percentile(n_d, 90)), 4),
-        }
+        n_p50 = draw_features(samples, weights)["n_p50"]  # the server's, for a model naming it
+        extra = {"n_p50": round(n_p50, 4), "n_p90": round(float(np.percentile(n_d, 90)), 4)}
     return {
         "spread_mean": round(float(k_d.mean()), 4),
         **extra,

@@ -32,7 +32,7 @@ from services.orchestrator.choice import fps_spread
 from services.orchestrator.selection import chunk_distances
 
 FEATURES = ("spread", "spread_exec", "grip_spread", "replan")  # the default set, from the candidates
-# Also known: the N draws' median pairwise distance (computed only for a model that names it: N^2 / 2).
+# Also known: the N draws' median pairwise distance (N^2 / 2 distances: computed only for a model naming it).
 DRAW_FEATURES = ("n_p50",)
 _STATE = re.compile(r"state\[(0|[1-9][0-9]{0,4})\]")
 
