@@ -133,9 +133,10 @@ def features(
     k_d = chunk_distances(cands, weights)[np.triu_indices(len(cands), 1)]
     extra = {}
     if samples is not None:  # robust dispersion of the whole draw: the diameter FPS finds is its extremes
-        n_d = chunk_distances(samples, weights)[np.triu_indices(len(samples), 1)]
-        n_p50 = draw_features(samples, weights)["n_p50"]  # the server's, for a model naming it
-        extra = {"n_p50": round(n_p50, 4), "n_p90": round(float(np.percentile(n_d, 90)), 4)}
+        dist = chunk_distances(samples, weights)
+        n_p90 = np.percentile(dist[np.triu_indices(len(samples), 1)], 90)
+        # n_p50 the server's own, for a model naming it
+        extra = {"n_p50": round(draw_features(dist)["n_p50"], 4), "n_p90": round(float(n_p90), 4)}
     return {
         "spread_mean": round(float(k_d.mean()), 4),
         **extra,

@@ -28,8 +28,8 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))  # this checkout's services, whichever is installed
 
+from services.orchestrator.trigger import DRAW_FEATURES, TriggerModel, known_feature, state_index  # noqa: E402
 from services.orchestrator.trigger import FEATURES as LEARNED_FEATURES  # noqa: E402
-from services.orchestrator.trigger import TriggerModel, known_feature, state_index  # noqa: E402
 
 # Each signal: lower = more skippable. The spreads are what the candidates show; "early" is the re-plan's
 # index (skipping the first re-plans), "gripper_open" the proprio gripper opening (Meta-World state[3]).
@@ -231,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
     names = tuple(f.strip() for f in args.features.split(","))
     if len(set(names)) != len(names) or not all(known_feature(f) for f in names):
         p.error(
-            f"--features: distinct names of {', '.join(LEARNED_FEATURES)}, n_p50 or state[i],"
+            f"--features: distinct names of {', '.join(LEARNED_FEATURES + DRAW_FEATURES)} or state[i],"
             f" got {args.features!r}"
         )
     try:

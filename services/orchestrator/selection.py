@@ -34,13 +34,16 @@ def chunk_distances(candidates: np.ndarray, weights: np.ndarray) -> np.ndarray:
     return np.sqrt(d2)
 
 
-def farthest_point_sample(candidates: np.ndarray, k: int, weights: np.ndarray | None = None) -> np.ndarray:
+def farthest_point_sample(
+    candidates: np.ndarray, k: int, weights: np.ndarray | None = None, distances: np.ndarray | None = None
+) -> np.ndarray:
     """Greedy farthest-point sampling: indices of ``k`` diverse chunks out of ``[N, H, D]``.
 
     Start rule: index 0. The N samples are i.i.d., so candidate 0 is an unbiased base-policy draw; keeping
     it means "steering" always has the base sample on the table and the rule needs no randomness. Each
     next pick maximises the distance to the nearest already-picked chunk; ties go to the lowest index.
-    If ``k >= N`` all indices are returned in greedy order.
+    If ``k >= N`` all indices are returned in greedy order. ``distances``: their
+    :func:`chunk_distances` when the caller has them already (the steerer's trigger reads them too).
     """
     cands = np.asarray(candidates)
     if cands.ndim != 3:
@@ -50,7 +53,7 @@ def farthest_point_sample(candidates: np.ndarray, k: int, weights: np.ndarray | 
         raise ValueError("farthest_point_sample needs N >= 1 candidates and k >= 1")
     w = np.ones(cands.shape[2]) if weights is None else np.asarray(weights, dtype=np.float64)
     k = min(k, n)
-    dist = chunk_distances(cands, w)
+    dist = chunk_distances(cands, w) if distances is None else np.asarray(distances)
     chosen = [0]
     nearest = dist[0].copy()
     nearest[0] = -1.0

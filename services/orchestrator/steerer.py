@@ -47,16 +47,15 @@ from services.common.deadlines import WouldMissDeadline
 from services.common.types import Observation
 from services.orchestrator.anytime import arrivals
 from services.orchestrator.bounded import Interrupted, bounded, check_frames
-from services.orchestrator.choice import (
-    carried,
-    conservative,
-    fps_spread,
-    in_k,
-    seam_distances,
-    seam_winner,
-)
+from services.orchestrator.choice import carried, conservative, fps_spread, in_k, seam_distances, seam_winner
 from services.orchestrator.pacing import Pacer
-from services.orchestrator.selection import TournamentResult, dimension_weights, farthest_point_sample, rank
+from services.orchestrator.selection import (
+    TournamentResult,
+    chunk_distances,
+    dimension_weights,
+    farthest_point_sample,
+    rank,
+)
 from services.orchestrator.step import StepFailed, StepOptions, StepResult
 
 
@@ -121,7 +120,8 @@ class Steerer:
 
         t = self._clock()
         weights = dimension_weights(samples.shape[2], opt.gripper_dims, opt.gripper_weight)
-        idx = farthest_point_sample(samples, opt.num_candidates, weights)
+        dist = chunk_distances(samples, weights)
+        idx = farthest_point_sample(samples, opt.num_candidates, weights, dist)
         cands = samples[idx]
         spread = fps_spread(cands, weights)
         seams = seam_distances(cands, previous, weights) if opt.seam != "off" else None
@@ -135,7 +135,7 @@ class Steerer:
         if spread < opt.skip_spread or (
             opt.trigger is not None
             and opt.trigger.undecisive(
-                obs, samples, cands, weights, opt.execute_steps, opt.gripper_dims, spread, opt.skip_score
+                obs, dist, cands, weights, opt.execute_steps, opt.gripper_dims, spread, opt.skip_score
             )
         ):
             if opt.trigger_k < 2:

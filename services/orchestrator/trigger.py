@@ -29,10 +29,9 @@ import numpy as np
 
 from services.common.types import Observation
 from services.orchestrator.choice import fps_spread
-from services.orchestrator.selection import chunk_distances
 
 FEATURES = ("spread", "spread_exec", "grip_spread", "replan")  # the default set, from the candidates
-# Also known: the N draws' median pairwise distance (N^2 / 2 distances: computed only for a model naming it).
+# Also known: the N draws' median pairwise distance (a median of N^2 / 2: taken only for a model naming it).
 DRAW_FEATURES = ("n_p50",)
 _STATE = re.compile(r"state\[(0|[1-9][0-9]{0,4})\]")
 
@@ -61,14 +60,12 @@ def state_features(state: np.ndarray, names: Sequence[str]) -> dict[str, float] 
     return {n: float(frame[i]) for n, i in idx.items()}
 
 
-def draw_features(samples: np.ndarray, weights: np.ndarray) -> dict[str, float]:
-    """``n_p50``: the median pairwise distance of the policy's N draws ``[N, H, D]``, in the spread's metric.
-    FPS's spread is the draw's extremes; the median is how much the policy is unsure as a whole (0 for one
-    draw)."""
-    if len(samples) < 2:
-        return {"n_p50": 0.0}
-    d = chunk_distances(samples, weights)
-    return {"n_p50": float(np.median(d[np.triu_indices(len(samples), 1)]))}
+def draw_features(distances: np.ndarray) -> dict[str, float]:
+    """``n_p50``: the median pairwise distance of the policy's N draws, from their ``[N, N]``
+    ``chunk_distances`` (the matrix FPS picks from). FPS's spread is the draw's extremes; the median is how
+    unsure the policy is as a whole (0 for one draw)."""
+    n = len(distances)
+    return {"n_p50": float(np.median(distances[np.triu_indices(n, 1)])) if n > 1 else 0.0}
 
 
 def trigger_features(
@@ -121,7 +118,7 @@ class TriggerModel:
     def undecisive(
         self,
         obs: Observation,
-        samples: np.ndarray,
+        distances: np.ndarray,
         candidates: np.ndarray,
         weights: np.ndarray,
         execute_steps: int,
@@ -130,13 +127,16 @@ class TriggerModel:
         skip_score: float,
     ) -> bool:
         """Whether the step may skip: P(this re-plan decides the episode) below ``skip_score`` (0: never).
-        A robot whose state lacks a ``state[i]`` this model reads is never skipped by it."""
+        A robot whose state lacks a ``state[i]`` this model reads is never skipped by it. ``distances``:
+        the N draws' ``chunk_distances``."""
+        if skip_score <= 0:
+            return False
         proprio = state_features(obs.state, self.features)
-        if skip_score <= 0 or proprio is None:
+        if proprio is None:
             return False
         feats = trigger_features(candidates, weights, execute_steps, obs.seq, gripper_dims, spread)
         if any(f in DRAW_FEATURES for f in self.features):
-            feats.update(draw_features(samples, weights))
+            feats.update(draw_features(distances))
         return self.p_decisive({**feats, **proprio}) < skip_score
 
     def to_dict(self) -> dict[str, Any]:

@@ -8,6 +8,7 @@ from hypothesis.extra.numpy import arrays
 
 from services.orchestrator.selection import (
     all_pairs,
+    chunk_distances,
     dimension_weights,
     farthest_point_sample,
     pairwise_from_probs,
@@ -67,6 +68,10 @@ def test_fps_exact_on_generic_inputs():
         cands = rng.normal(size=(15, 5, 4))
         w = dimension_weights(4)
         assert farthest_point_sample(cands, 5, w).tolist() == brute_force_fps(cands, 5, w)
+        # the caller's own distance matrix (the steerer's, which its trigger reads too): the same picks
+        assert farthest_point_sample(cands, 5, w, chunk_distances(cands, w)).tolist() == brute_force_fps(
+            cands, 5, w
+        )
 
 
 def test_fps_honours_gripper_weight():

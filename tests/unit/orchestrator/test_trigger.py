@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from services.common.types import Observation
+from services.orchestrator.selection import chunk_distances
 from services.orchestrator.steerer import Steerer, StepOptions
 from services.orchestrator.trigger import (
     FEATURES,
@@ -131,10 +132,10 @@ def test_a_models_feature_names_are_checked(tmp_path):
 
 def test_a_model_may_read_the_whole_draws_dispersion_computed_only_when_named():
     one = np.zeros((1, 4, 4))
-    assert draw_features(one, W) == {"n_p50": 0.0}
+    assert draw_features(chunk_distances(one, W)) == {"n_p50": 0.0}
     draw = np.zeros((3, 4, 4))
     draw[1] += 1.0  # distances: 0-1 sqrt(4 * 3.25), 0-2 0, 1-2 sqrt(4 * 3.25): median sqrt(13)
-    assert draw_features(draw, W)["n_p50"] == pytest.approx(np.sqrt(13.0))
+    assert draw_features(chunk_distances(draw, W))["n_p50"] == pytest.approx(np.sqrt(13.0))
     m = TriggerModel(
         mean=(1.0,), scale=(1.0,), weights=(4.0,), bias=0.0, skip_score=0.5, fit={}, features=("n_p50",)
     )  # P(decisive) = sigmoid(4 (n_p50 - 1))
