@@ -32,6 +32,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shlex
 import sys
 import tempfile
@@ -120,6 +121,21 @@ def arms(
         ]
         raise SystemExit(f"latency_features: --arms: unknown {unknown}; known: {known}")
     return {n: table[n] for n in names}
+
+
+def report_text(report: dict[str, Any]) -> str:
+    """The report as indented JSON, each arm's episode records one to a line (indented, their spread
+    lists would take a line a number)."""
+    rows: list[str] = []
+    arms = {}
+    for name, arm in report.get("arms", {}).items():
+        if isinstance(arm, dict) and isinstance(arm.get("per_episode"), list):
+            marks = [f"\0{len(rows) + i}" for i in range(len(arm["per_episode"]))]
+            rows.extend(json.dumps(ep) for ep in arm["per_episode"])
+            arm = {**arm, "per_episode": marks}
+        arms[name] = arm
+    text = json.dumps({**report, "arms": arms} if arms else report, indent=1)
+    return re.sub(r'"\\u0000(\d+)"', lambda m: rows[int(m.group(1))], text) + "\n"
 
 
 def capacities(items: list[str]) -> dict[str, Any]:
@@ -254,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
         report = json.loads(out.read_text())
         report["capacity"] = capacity
         report["capacity_command"] = command
-        out.write_text(json.dumps(report, indent=1) + "\n")
+        out.write_text(report_text(report))
         print(f"wrote capacity into {out}: {json.dumps(capacity)[:300]}")
         return 0
     if args.ics < 1 or args.seeds < 1 or args.robots < 1 or args.obs_noise < 0 or args.first_seed < 0:
@@ -345,7 +361,7 @@ def main(argv: list[str] | None = None) -> int:
         "command": "python bench/latency_features.py "
         + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:])),
     }
-    out.write_text(json.dumps(report, indent=1) + "\n")
+    out.write_text(report_text(report))
     plot(report, out.with_suffix(".png"))
     for name, r in report["arms"].items():
         print(

@@ -105,3 +105,18 @@ def test_throughput_is_compared_at_the_largest_robot_count_both_pass(tmp_path):
     none = _report(tmp_path / "none.json", 0, 0, [{"passed": False}])
     got = latency_features.capacities([f"paper-h100={none},{on}"])["paper-h100"]["throughput"]
     assert got["robots"] is None and "no robot count" in got["reason"]
+
+
+def test_the_report_is_indented_json_with_one_line_per_episode():
+    eps = [
+        {"task": "push-v3", "ic": i, "success": i % 2 == 0, "fps_spread": [1.5, 2.0, 0.25]} for i in range(3)
+    ]
+    report = {
+        "arms": {"steered": {"success": 0.5, "per_episode": eps}, "base": {"success": 0.1}},
+        "command": "x",
+    }
+    text = latency_features.report_text(report)
+    assert json.loads(text) == report
+    lines = text.splitlines()
+    assert sum('"fps_spread": [1.5, 2.0, 0.25]' in line for line in lines) == 3  # each record on its own line
+    assert json.loads(latency_features.report_text({"command": "no arms"})) == {"command": "no arms"}
