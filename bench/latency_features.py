@@ -19,7 +19,9 @@ Trigger sweeps: ``skip@X`` arms (the trigger at ``skip_spread`` X), ``skip@tasks
 own threshold from ``--skip-tasks``, a ``bench/skip_spread_tasks.py`` report chosen on another block) and
 ``skip@model`` (the learned trigger of ``--skip-model`` at its fitted ``skip_score``). ``+carry`` after a skip arm
 adds ``skip_carry`` (a skipped step takes the candidate continuing the previous chunk); ``+kM`` adds
-``trigger_k`` M (what the trigger flags runs a tournament among FPS's first M candidates instead).
+``trigger_k`` M (what the trigger flags runs a tournament among FPS's first M candidates instead); ``+bB``
+adds ``skip_budget`` B (at most B steps of an episode flagged; later ones run the full tournament);
+``+sP`` after ``skip@model`` sets its ``skip_score`` to P instead of the file's (another share skipped).
 
 Writes ``bench/results/latency_features.json`` (``{"arms": {NAME: {"success", "se",
 "idle_s_per_replan", "episode_wall_s", "wm_calls_per_episode", "spec_hit_rate", "seam_jerk", ...,
@@ -103,10 +105,15 @@ def arms(
             for e in extras:  # +carry: skip_carry; +kM: what the trigger flags runs a tournament among M
                 if e == "carry":
                     more["skip_carry"] = True
-                elif e[:1] == "k" and e[1:].isdigit():
-                    more["trigger_k"] = int(e[1:])
+                elif e[:1] in ("k", "b") and e[1:].isdigit():
+                    more["trigger_k" if e[0] == "k" else "skip_budget"] = int(e[1:])
+                elif e[:1] == "s" and name == "skip@model" and _unit(e[1:]) is not None:
+                    more["skip_score"] = _unit(e[1:])
                 else:
-                    raise SystemExit(f"latency_features: --arms {full!r}: +carry or +kM after a skip arm")
+                    raise SystemExit(
+                        f"latency_features: --arms {full!r}: +carry, +kM, +bB (or +sP after skip@model)"
+                        " after a skip arm"
+                    )
             table[full] = (steering, {**opts, **more})
     unknown = [n for n in names if n not in table]
     if unknown:
@@ -118,9 +125,20 @@ def arms(
             "skip@model",
             "SKIP+carry",
             "SKIP+kM",
+            "SKIP+bB",
+            "skip@model+sP",
         ]
         raise SystemExit(f"latency_features: --arms: unknown {unknown}; known: {known}")
     return {n: table[n] for n in names}
+
+
+def _unit(text: str) -> float | None:
+    """``text`` as a number in (0, 1], else None."""
+    try:
+        v = float(text)
+    except ValueError:
+        return None
+    return v if 0.0 < v <= 1.0 else None
 
 
 def report_text(report: dict[str, Any]) -> str:

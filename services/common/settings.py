@@ -67,6 +67,10 @@ class SteeringSettings(_Section):
     # A step either trigger flags runs a smaller tournament instead of none: among the first trigger_k
     # FPS candidates (candidate 0 and the farthest from it, ...; selection "reduced"). 0 or 1: skip it.
     trigger_k: int = Field(0, ge=0)
+    # At most this many steps of a session are flagged by either trigger; later ones run the full
+    # tournament (0: no limit). The learned trigger's skips cost episodes where a stuck robot keeps
+    # re-planning: late re-plans look undecisive (docs/steering.md, the skip budget).
+    skip_budget: int = Field(0, ge=0)
     # Conservative switch: leave candidate 0 only for a winner with P(beats candidate 0) >= 0.5 + this.
     switch_delta: float = Field(0.0, ge=0, le=0.5)
     # Anytime tournament: at the world model's cut-off, vote among the candidates whose frames arrived

@@ -20,6 +20,7 @@ ARM_OPTIONS = (
     "skip_spread",
     "skip_carry",
     "trigger_k",
+    "skip_budget",
     "switch_delta",
     "anytime",
     "seam",

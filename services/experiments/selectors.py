@@ -99,12 +99,14 @@ class SteeredSelector:
         self.seed, self.ic, self.robot = seed, ic, robot
         self._loop = asyncio.new_event_loop()
         self._tail: np.ndarray | None = None  # what the robot did not execute of the last chunk (seam)
+        self._flagged = 0  # the episode's steps a trigger flagged (the skip budget's count, as a session's)
 
     def __call__(self, obs: Observation) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         self._seeded.next_seed = replan_seed(self.seed, self.ic, obs.task, obs.seq)
         sent = pixels_only(obs) if self.robot == "pixels" else obs
-        opt = self.steerer.options
-        res = self._loop.run_until_complete(self.steerer.step(sent, previous=self._tail))
+        opt = self.steerer.options.with_(flagged_so_far=self._flagged)
+        res = self._loop.run_until_complete(self.steerer.step(sent, opt, previous=self._tail))
+        self._flagged += int(res.flagged)
         self._tail = res.actions[res.execute_steps :] if wants_tail(opt.seam, opt.skip_carry) else None
         k = opt.num_candidates
         record: dict[str, np.ndarray] = {

@@ -151,6 +151,7 @@ def evaluate(
         "skip_spread": st.skip_spread,
         "skip_carry": st.skip_carry,
         "trigger_k": st.trigger_k,
+        "skip_budget": st.skip_budget,
         "switch_delta": st.switch_delta,
         "anytime": st.anytime,
         "seam": st.seam,

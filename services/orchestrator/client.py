@@ -365,6 +365,7 @@ def end_totals(resp: steering_pb2.EndSessionResponse) -> dict[str, int]:
         "steps": resp.steps,
         "fallbacks": resp.fallbacks,
         "dropped_observations": resp.dropped_observations,
+        "flagged": resp.flagged,
     }
 
 

@@ -323,6 +323,7 @@ class SteeringServicer:
                 steps=rec.steps,
                 fallbacks=rec.fallbacks,
                 dropped_observations=rec.dropped,
+                flagged=rec.flagged,
             )
         except Exception as exc:
             code, details = status_for(exc, "EndSession")

@@ -77,6 +77,7 @@ def resolve_options(
     n_req, k_req = _int_at_least(req, "num_samples"), _int_at_least(req, "num_candidates")
     e_req = _int_at_least(req, "execute_steps")
     t_req = _int_at_least(req, "trigger_k", 0)
+    b_req = _int_at_least(req, "skip_budget", 0)
     n_asked = n_req if n_req is not None else s.num_samples
     if k_req is not None and k_req > n_asked:
         raise InvalidArgument("options.num_candidates", f"K={k_req} exceeds num_samples N={n_asked}")
@@ -120,6 +121,7 @@ def resolve_options(
         skip_score=skip_score,
         skip_carry=bool(req.get("skip_carry", s.skip_carry)),
         trigger_k=min(t_req if t_req is not None else s.trigger_k, int(k)),
+        skip_budget=b_req if b_req is not None else s.skip_budget,
     )
 
 
@@ -140,10 +142,14 @@ def step_seed(session_seed: int, seq: int) -> int:
 
 
 def step_options(
-    base: StepOptions, opts: SessionOptions, budget_s: float, seq: int | None = None
+    base: StepOptions, opts: SessionOptions, budget_s: float, seq: int | None = None, flagged: int = 0
 ) -> StepOptions:
-    """``base`` (the server's steering settings) with what the session chose, the step's time budget and
-    its policy seed."""
+    """``base`` (the server's steering settings) with what the session chose, the step's time budget, its
+    policy seed and how many of the session's steps a trigger flagged so far (the skip budget's)."""
     chosen: dict[str, Any] = {n: getattr(opts, n) for n in SESSION_OPTIONS if n in _STEP_FIELDS}
-    chosen.update(deadline_s=budget_s, seed=None if seq is None else step_seed(opts.seed, seq))
+    chosen.update(
+        deadline_s=budget_s,
+        seed=None if seq is None else step_seed(opts.seed, seq),
+        flagged_so_far=int(flagged),
+    )
     return base.with_(**chosen)

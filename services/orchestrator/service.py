@@ -206,8 +206,10 @@ class SteeringService:
 
     # -------------------------------------------------------------------------------------- steps
 
-    def step_options(self, opts: SessionOptions, budget_s: float, seq: int | None = None) -> StepOptions:
-        return step_options(self._base_options, opts, budget_s, seq)
+    def step_options(
+        self, opts: SessionOptions, budget_s: float, seq: int | None = None, flagged: int = 0
+    ) -> StepOptions:
+        return step_options(self._base_options, opts, budget_s, seq, flagged)
 
     async def step(
         self,
@@ -257,7 +259,7 @@ class SteeringService:
             if speculating:
                 outcome, result = await self.pipeline.resolve(session_id, obs, t_recv, budget, images)
             if result is None:
-                obs, result, t_plan = await self._plan(session_id, obs, opts, budget, images)
+                obs, result, t_plan = await self._plan(session_id, obs, rec, budget, images)
             elif images is not None and self._reads_images:  # a hit: for the recording and the next plan
                 async with self._decoding:
                     obs = dataclasses.replace(obs, images=await images.decode_async())
@@ -265,7 +267,7 @@ class SteeringService:
             self.steps.leave()
         try:
             updated = await self.store.record_step(
-                session_id, seq=obs.seq, fallback=result.fallback, dropped=dropped
+                session_id, seq=obs.seq, fallback=result.fallback, dropped=dropped, flagged=result.flagged
             )
         except StaleStep as exc:
             raise InvalidArgument(
@@ -292,7 +294,7 @@ class SteeringService:
         self.recorder.record_step(updated, obs, reply, images=None if obs.images else images)
         obs_metrics.observe_step(reply, debias=opts.debias, indexed_critic=self._indexed_critic)
         if speculating and not self.draining:
-            nxt = self.step_options(opts, opts.deadline_s, obs.seq + 1).with_(pace=False)
+            nxt = self.step_options(opts, opts.deadline_s, obs.seq + 1, updated.flagged).with_(pace=False)
             tail = result.actions[result.execute_steps :] if opts.uses_tail else None
             await self.pipeline.start(session_id, obs, result, nxt, tail, self._reads_images)
         return reply
@@ -301,7 +303,7 @@ class SteeringService:
         self,
         session_id: str,
         obs: Observation,
-        opts: SessionOptions,
+        rec: SessionRecord,
         budget: Callable[[], float],
         images: EncodedImages | None,
     ) -> tuple[Observation, StepResult, float]:
@@ -317,10 +319,11 @@ class SteeringService:
             if b <= self.steering_defaults.deadline_margin_s:
                 raise DeadlineExceeded("the step's deadline passed while it waited for a planning slot")
             try:
+                opts = rec.options
                 previous = self.tails.get(session_id, obs.seq) if opts.uses_tail else None
                 result = await self.steerer.step(
                     obs,
-                    self.step_options(opts, b, obs.seq),
+                    self.step_options(opts, b, obs.seq, rec.flagged),
                     interrupt=self.steps.interrupt(),
                     previous=previous,
                 )

@@ -38,6 +38,7 @@ class SessionOptions:
     skip_score: float = _STEERING.skip_score
     skip_carry: bool = _STEERING.skip_carry
     trigger_k: int = _STEERING.trigger_k
+    skip_budget: int = _STEERING.skip_budget
 
     @property
     def uses_tail(self) -> bool:

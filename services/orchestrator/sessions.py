@@ -1,7 +1,7 @@
 """Session state: one interface, an in-process store and a Redis store.
 
 A session is a small JSON-able record: its options (``session_options.py``), its client's name, counters
-(steps, fallbacks, dropped observations), the last ``seq`` served and created / last-seen wall-clock
+(steps, fallbacks, dropped observations, steps a trigger flagged: the skip budget's), the last ``seq`` served and created / last-seen wall-clock
 times. Orchestrator replicas keep nothing else, so any replica (or a restarted process) that reaches the
 same Redis continues any session.
 
@@ -59,6 +59,7 @@ class SessionRecord:
     fallbacks: int = 0
     dropped: int = 0
     last_seq: int = -1  # -1: no step yet
+    flagged: int = 0  # steps either trigger flagged (skipped or reduced): what steering.skip_budget caps
 
     def to_fields(self) -> dict[str, str]:
         """Flat string fields (a Redis hash): options as JSON, numbers as decimal text."""
@@ -71,6 +72,7 @@ class SessionRecord:
             "fallbacks": str(int(self.fallbacks)),
             "dropped": str(int(self.dropped)),
             "last_seq": str(int(self.last_seq)),
+            "flagged": str(int(self.flagged)),
         }
 
     @classmethod
@@ -85,6 +87,7 @@ class SessionRecord:
             fallbacks=int(f.get("fallbacks", 0)),
             dropped=int(f.get("dropped", 0)),
             last_seq=int(f.get("last_seq", -1)),
+            flagged=int(f.get("flagged", 0)),
         )
 
 
@@ -99,9 +102,10 @@ class SessionStore(Protocol):
     async def get(self, session_id: str) -> SessionRecord | None: ...
 
     async def record_step(
-        self, session_id: str, *, seq: int, fallback: bool, dropped: int
+        self, session_id: str, *, seq: int, fallback: bool, dropped: int, flagged: bool = False
     ) -> SessionRecord | None:
-        """Atomically count one step (and ``dropped`` skipped observations), raise ``last_seq`` to ``seq``,
+        """Atomically count one step (and ``dropped`` skipped observations, and whether a trigger flagged
+        it), raise ``last_seq`` to ``seq``,
         refresh the idle timer. Returns the updated record, or None if the session is gone; raises
         :class:`StaleStep` (counting nothing) when ``seq`` is older than ``last_seq``."""
 
@@ -156,7 +160,7 @@ class MemorySessionStore:
             return rec
 
     async def record_step(
-        self, session_id: str, *, seq: int, fallback: bool, dropped: int
+        self, session_id: str, *, seq: int, fallback: bool, dropped: int, flagged: bool = False
     ) -> SessionRecord | None:
         with self._lock:
             now = self._clock()
@@ -171,6 +175,7 @@ class MemorySessionStore:
                 steps=rec.steps + 1,
                 fallbacks=rec.fallbacks + int(bool(fallback)),
                 dropped=rec.dropped + int(dropped),
+                flagged=rec.flagged + int(bool(flagged)),
                 last_seq=max(rec.last_seq, int(seq)),
                 last_seen=now,
             )
@@ -216,7 +221,7 @@ end
 return 1
 """
 
-# ARGV: sid, now, ttl_ms, seq, fallback (0/1), dropped. A seq older than the last: {STALE, last}.
+# ARGV: sid, now, ttl_ms, seq, fallback (0/1), dropped, flagged (0/1). A seq older than the last: {STALE, last}.
 _STALE = "__stale__"
 _STEP = """
 if redis.call('EXISTS', KEYS[1]) == 0 then return false end
@@ -225,6 +230,7 @@ if tonumber(ARGV[4]) < last then return {'__stale__', tostring(last)} end
 redis.call('HINCRBY', KEYS[1], 'steps', 1)
 redis.call('HINCRBY', KEYS[1], 'fallbacks', ARGV[5])
 redis.call('HINCRBY', KEYS[1], 'dropped', ARGV[6])
+redis.call('HINCRBY', KEYS[1], 'flagged', ARGV[7])
 if tonumber(ARGV[4]) > last then redis.call('HSET', KEYS[1], 'last_seq', ARGV[4]) end
 redis.call('HSET', KEYS[1], 'last_seen', ARGV[2])
 local ttl = tonumber(ARGV[3])
@@ -330,7 +336,7 @@ class RedisSessionStore:
         return SessionRecord.from_fields(session_id, {_s(k): _s(v) for k, v in h.items()}) if h else None
 
     async def record_step(
-        self, session_id: str, *, seq: int, fallback: bool, dropped: int
+        self, session_id: str, *, seq: int, fallback: bool, dropped: int, flagged: bool = False
     ) -> SessionRecord | None:
         out = await self._run(
             self._step(
@@ -342,6 +348,7 @@ class RedisSessionStore:
                     int(seq),
                     int(bool(fallback)),
                     int(dropped),
+                    int(bool(flagged)),
                 ],
             )
         )

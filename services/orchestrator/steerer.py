@@ -132,12 +132,7 @@ class Steerer:
         # A step the trigger flags with trigger_k >= 2 is "reduced" instead: a tournament among FPS's first
         # trigger_k picks (candidate 0 and the farthest from it, ...), fewer videos and critic pairs.
         used = len(cands)
-        if spread < opt.skip_spread or (
-            opt.trigger is not None
-            and opt.trigger.undecisive(
-                obs, dist, cands, weights, opt.execute_steps, opt.gripper_dims, spread, opt.skip_score
-            )
-        ):
+        if opt.flags(obs, dist, cands, weights, spread):
             if opt.trigger_k < 2:
                 pick = carried(cands, previous, weights) if opt.skip_carry else 0
                 return self._finish(

@@ -13,6 +13,7 @@ import numpy as np
 
 from services.common.capabilities import FrameRef
 from services.common.settings import SteeringSettings
+from services.common.types import Observation
 from services.orchestrator.selection import TournamentResult
 from services.orchestrator.trigger import TriggerModel
 
@@ -55,6 +56,10 @@ class StepOptions:
     trigger: TriggerModel | None = None  # from steering.skip_model, loaded once by from_settings
     skip_carry: bool = _STEERING.skip_carry
     trigger_k: int = _STEERING.trigger_k
+    skip_budget: int = _STEERING.skip_budget
+    # The session's steps a trigger flagged so far (its record's ``flagged``): with skip_budget > 0, a
+    # step after skip_budget of them is never flagged.
+    flagged_so_far: int = 0
     switch_delta: float = _STEERING.switch_delta
     anytime: bool = _STEERING.anytime
     seam: str = _STEERING.seam
@@ -70,6 +75,32 @@ class StepOptions:
 
     def with_(self, **changes: Any) -> StepOptions:
         return replace(self, **changes)
+
+    def flags(
+        self,
+        obs: Observation,
+        distances: np.ndarray,
+        candidates: np.ndarray,
+        weights: np.ndarray,
+        spread: float,
+    ) -> bool:
+        """Whether either trigger flags the step: the FPS ``spread`` under ``skip_spread``, or the learned
+        trigger (``distances``: the N draws' ``chunk_distances``). Never once the session spent its skip
+        budget: a robot that keeps re-planning (stuck) looks undecisive late in an episode."""
+        if 0 < self.skip_budget <= self.flagged_so_far:
+            return False
+        if spread < self.skip_spread:
+            return True
+        return self.trigger is not None and self.trigger.undecisive(
+            obs,
+            distances,
+            candidates,
+            weights,
+            self.execute_steps,
+            self.gripper_dims,
+            spread,
+            self.skip_score,
+        )
 
 
 @dataclass(frozen=True)
@@ -91,3 +122,8 @@ class StepResult:
     switch_margin: float = 0.0  # P(tournament winner beats candidate 0) - 0.5 (0 when candidate 0 won)
     kept_base: bool = False  # the conservative switch kept candidate 0
     seam_distances: np.ndarray | None = None  # [K] RMS distance to the previous chunk's unexecuted tail
+
+    @property
+    def flagged(self) -> bool:
+        """A trigger flagged the step (what the session's skip budget counts)."""
+        return self.selection in ("skipped", "reduced")

@@ -31,7 +31,7 @@ def test_session_over_steps_and_a_stream(loop_thread):
     assert (info.action_horizon, info.action_dim) == (8, 4)
     assert [ch.seq for ch in chunks] == [0, 1] and all(ch.actions.shape == (8, 4) for ch in chunks)
     assert streamed is not None and streamed.seq == 2 and not streamed.fallback
-    assert totals == {"steps": 3, "fallbacks": 0, "dropped_observations": 0}
+    assert totals == {"steps": 3, "fallbacks": 0, "dropped_observations": 0, "flagged": 0}
 
 
 def test_unavailable_is_retried_until_the_deadline_then_reported():

@@ -46,12 +46,32 @@ def test_short_episode_over_step_then_stream_is_recorded(loop_thread, tmp_path):
                 ch = s.recv(timeout=5)
                 assert ch.seq == 3 + i and ch.dropped_observations == 0
         totals = c.end_session("success")
-    assert totals == {"steps": 6, "fallbacks": 0, "dropped_observations": 0}
+    assert totals == {"steps": 6, "fallbacks": 0, "dropped_observations": 0, "flagged": 0}
     assert srv.service.recorder.drain(10)
     store = EpisodeStore(tmp_path / "episodes")
     ep = store.load(0)
     assert ep.success and ep.kind == "steered" and ep.length == 6 * 4 and ep.n_frames == 6
     assert ep.meta["outcome"] == "success" and list(ep.extras["seq"]) == list(range(6))
+
+
+def test_a_skip_budget_over_grpc_flags_that_many_steps_then_steers(loop_thread):
+    srv = loop_thread.start()
+    with client(srv) as c:
+        info = c.open_session(
+            task="push-v3", num_samples=12, num_candidates=3, skip_spread=1e9, skip_budget=2
+        )
+        assert info.options["skip_budget"] == 2
+        got = [c.step(observation(seq), timeout=5).selection for seq in range(2)]
+        with c.stream() as s:  # the count is the session's, whichever call path steps it
+            s.send(observation(2))
+            got.append(s.recv(timeout=5).selection)
+        assert got == ["skipped", "skipped", ""]
+        assert c.end_session("success") == {
+            "steps": 3,
+            "fallbacks": 0,
+            "dropped_observations": 0,
+            "flagged": 2,
+        }
 
 
 def test_stream_plans_on_the_newest_observation_and_counts_the_dropped(loop_thread):

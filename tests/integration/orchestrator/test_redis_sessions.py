@@ -44,10 +44,13 @@ def test_store_semantics_across_two_replicas(redis_url):
         assert await a.count() == 3
         # 40 concurrent step updates (retries of one seq) from two replicas: none lost.
         await asyncio.gather(
-            *[(a if i % 2 else b).record_step("s0", seq=39, fallback=i < 10, dropped=2) for i in range(40)]
+            *[
+                (a if i % 2 else b).record_step("s0", seq=39, fallback=i < 10, dropped=2, flagged=i % 4 == 0)
+                for i in range(40)
+            ]
         )
         got = await b.get("s0")
-        assert (got.steps, got.fallbacks, got.dropped, got.last_seq) == (40, 10, 80, 39)
+        assert (got.steps, got.fallbacks, got.dropped, got.last_seq, got.flagged) == (40, 10, 80, 39, 10)
         with pytest.raises(StaleStep):  # an older seq is refused atomically, counting nothing
             await a.record_step("s0", seq=38, fallback=True, dropped=1)
         assert (await b.get("s0")).steps == 40

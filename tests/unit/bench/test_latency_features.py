@@ -27,13 +27,15 @@ def test_all_is_every_feature_at_once_and_unknown_arms_are_refused():
     assert latency_features.arms(["skip@3.5"]) == {"skip@3.5": (True, {"skip_spread": 3.5})}
     with pytest.raises(SystemExit, match="skip@SPREAD"):
         latency_features.arms(["skip@wide"])
-    # +carry and +kM add skip_carry and trigger_k to a skip arm
-    assert latency_features.arms(["skip@3.2+carry", "skip@4.2+k2"]) == {
+    # +carry, +kM and +bB add skip_carry, trigger_k and skip_budget to a skip arm
+    assert latency_features.arms(["skip@3.2+carry", "skip@4.2+k2", "skip@4.2+b3"]) == {
         "skip@3.2+carry": (True, {"skip_spread": 3.2, "skip_carry": True}),
         "skip@4.2+k2": (True, {"skip_spread": 4.2, "trigger_k": 2}),
+        "skip@4.2+b3": (True, {"skip_spread": 4.2, "skip_budget": 3}),
     }
-    with pytest.raises(SystemExit, match=r"\+carry or \+kM"):
-        latency_features.arms(["skip@3.2+fast"])
+    for bad in ("skip@3.2+fast", "skip@3.2+b", "skip@3.2+b-1", "skip@3.2+s0.1", "skip@model+s2"):
+        with pytest.raises(SystemExit, match=r"\+carry, \+kM, \+bB"):
+            latency_features.arms([bad])
 
 
 def test_the_per_task_arm_reads_its_thresholds_from_a_selection_report(tmp_path):
@@ -70,6 +72,11 @@ def _report(path, capacity, skipped, points=None):
 def test_the_learned_trigger_arm_asks_for_the_models_own_threshold(tmp_path):
     got = latency_features.arms(["skip@model"])  # the committed model
     assert 0 < got["skip@model"][1]["skip_score"] < 1 and got["skip@model"][0] is True
+    # +sP: another threshold of the same model; with +bB, a budget too
+    assert latency_features.arms(["skip@model+s0.12+b3"])["skip@model+s0.12+b3"] == (
+        True,
+        {"skip_score": 0.12, "skip_budget": 3},
+    )
     bad = tmp_path / "t.json"
     bad.write_text("{}")
     with pytest.raises(SystemExit, match="--skip-model"):

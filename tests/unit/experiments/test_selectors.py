@@ -1,5 +1,7 @@
 """The in-process steered robot: what reaches the steering core, and where the diagnostics come from."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -106,3 +108,17 @@ def test_a_seam_aware_robot_measures_each_step_against_its_last_chunks_unexecute
     np.testing.assert_array_equal(calls[1], first[2:])  # what the robot did not execute of the first chunk
     assert {"skipped", "partial", "fps_spread", "switch_margin", "kept_base"} <= set(record)
     assert not record["skipped"] and record["fps_spread"] > 0
+
+
+def test_an_in_process_episode_spends_its_skip_budget_as_a_session_does():
+    wm = _LearnedWM()
+    opts = StepOptions(num_samples=8, num_candidates=3, skip_spread=1e9, skip_budget=2)
+    sel = SteeredSelector(_Policy(), wm, _Critic(), opts)
+    try:
+        chosen = []
+        for seq in range(4):
+            sel(dataclasses.replace(_obs(), seq=seq))
+            chosen.append(len(wm.seen))
+    finally:
+        sel.close()
+    assert chosen == [0, 0, 1, 2]  # two skipped steps, then every step runs the world model

@@ -246,3 +246,22 @@ def test_a_session_whose_speculations_keep_missing_stops_speculating_but_probes(
         assert steerer.worldmodel.predictions == 5  # seqs 1-4 and the probe
 
     asyncio.run(main())
+
+
+def test_a_speculation_spends_the_sessions_skip_budget_as_the_fresh_plan_would():
+    async def main():
+        svc = service()
+        opts = {"task": "push", "speculate": True, "seed": 3, "skip_spread": 1e9, "skip_budget": 1}
+        sid = (await svc.open_session(opts)).session_id
+        obs = dataclasses.replace(observation(0), images={})
+        got = []
+        for _ in range(3):
+            reply = await svc.step(sid, obs)
+            got.append((reply.speculation.result, reply.result.selection))
+            await _settle(svc)
+            obs = robot_next(obs, reply.result.actions, reply.result.execute_steps, noise=0.001)
+        # the first step spends the budget; the speculations made after it plan in full, and hit
+        assert got == [("none", "skipped"), ("hit", ""), ("hit", "")]
+        assert (await svc.end_session(sid)).flagged == 1
+
+    asyncio.run(main())

@@ -257,6 +257,9 @@ def test_issue_19_options_are_session_options_with_the_servers_defaults():
         ({"skip_carry": "yes"}, "options.skip_carry"),
         ({"trigger_k": -1}, "options.trigger_k"),
         ({"trigger_k": 1.5}, "options.trigger_k"),
+        ({"skip_budget": -1}, "options.skip_budget"),
+        ({"skip_budget": 2.0}, "options.skip_budget"),
+        ({"skip_budget": True}, "options.skip_budget"),
         ({"seam": "smooth"}, "options.seam"),
         ({"seam_weight": "a"}, "options.seam_weight"),
     ]:
@@ -311,6 +314,24 @@ def test_carrying_sessions_keep_the_previous_tail_for_their_skipped_steps():
         d = np.mean(((second.result.candidates[:, : len(tail)] - tail) * [1, 1, 1, 0.5]) ** 2, axis=(1, 2))
         assert second.result.selection == "skipped" and second.result.chosen_index == int(np.argmin(d))
         assert svc.resolve_options({"task": "push"}).skip_carry is False  # off unless asked
+
+    run(main())
+
+
+def test_a_sessions_skip_budget_caps_its_flagged_steps_counted_in_its_record():
+    async def main():
+        svc = service()
+        assert svc.resolve_options({"task": "push"}).skip_budget == 0  # no limit unless asked
+        opts = {"task": "push", "skip_spread": 1e9, "skip_budget": 2}
+        sid = (await svc.open_session(opts, "robot")).session_id
+        got = [(await svc.step(sid, observation(i))).result.selection for i in range(4)]
+        assert got == ["skipped", "skipped", "", ""]  # the third step on: the full tournament
+        ended = await svc.end_session(sid)
+        assert (ended.steps, ended.flagged) == (4, 2)
+        # without a budget every step is flagged, and the record counts each one
+        sid = (await svc.open_session({"task": "push", "skip_spread": 1e9}, "robot")).session_id
+        for i in range(3):
+            assert (await svc.step(sid, observation(i))).record.flagged == i + 1
 
     run(main())
 

@@ -25,7 +25,7 @@ def rec(sid, **kw):
 
 
 def test_record_round_trips_through_flat_string_fields():
-    r = rec("abc", client_name="franka", created=1.5, steps=3, fallbacks=1, dropped=2, last_seq=7)
+    r = rec("abc", client_name="franka", created=1.5, steps=3, fallbacks=1, dropped=2, last_seq=7, flagged=2)
     fields = r.to_fields()
     assert all(isinstance(v, str) for v in fields.values())
     assert SessionRecord.from_fields("abc", fields) == r
@@ -41,10 +41,13 @@ def test_memory_store_counts_limits_and_ends_atomically():
         with pytest.raises(SessionLimitReached):
             await store.create(rec("c"), max_sessions=2)
         await asyncio.gather(
-            *[store.record_step("a", seq=i, fallback=i % 2 == 0, dropped=1) for i in range(10)]
+            *[
+                store.record_step("a", seq=i, fallback=i % 2 == 0, dropped=1, flagged=i % 5 == 0)
+                for i in range(10)
+            ]
         )
         got = await store.get("a")
-        assert (got.steps, got.fallbacks, got.dropped, got.last_seq) == (10, 5, 10, 9)
+        assert (got.steps, got.fallbacks, got.dropped, got.last_seq, got.flagged) == (10, 5, 10, 9, 2)
         ended = await store.end("a")
         assert ended.steps == 10 and await store.get("a") is None and await store.end("a") is None
         assert await store.record_step("a", seq=11, fallback=False, dropped=0) is None  # never resurrected

@@ -78,6 +78,18 @@ def test_a_flagged_step_with_trigger_k_runs_a_smaller_tournament():
     assert step(st, num_samples=4, num_candidates=4, skip_spread=99.0, trigger_k=1).selection == "skipped"
 
 
+def test_a_spent_skip_budget_runs_the_full_tournament_for_either_trigger():
+    wm, critic = CountingWorldModel(), Critic()
+    st = Steerer(FixedPolicy([0.0, 0.5, -0.5, 0.3]), wm, critic)
+    base = dict(num_samples=4, num_candidates=4, skip_spread=99.0, skip_budget=2)
+    assert step(st, flagged_so_far=1, **base).selection == "skipped" and wm.calls == 0
+    spent = step(st, flagged_so_far=2, **base)
+    assert spent.selection == "" and spent.flagged is False and wm.calls == 1 and critic.calls == 1
+    assert spent.result is not None and not np.isnan(spent.result.votes).any()  # all four voted
+    assert step(st, flagged_so_far=5, **{**base, "trigger_k": 2}).selection == ""  # no reduced one either
+    assert step(st, flagged_so_far=99, **{**base, "skip_budget": 0}).flagged  # 0: no limit
+
+
 def test_diverse_candidates_are_steered_and_their_spread_reported():
     st = Steerer(FixedPolicy([0.0, 0.5, -0.5]), CountingWorldModel(), Critic())
     res = step(st, num_samples=3, num_candidates=3, skip_spread=0.01)

@@ -20,7 +20,7 @@ OUTCOME_SUCCESS: Outcome
 OUTCOME_FAILURE: Outcome
 
 class SessionOptions(_message.Message):
-    __slots__ = ("task", "steering", "num_samples", "num_candidates", "deadline_s", "execute_steps", "debias", "seed", "skip_spread", "switch_delta", "anytime", "seam", "seam_weight", "speculate", "skip_score", "skip_carry", "trigger_k")
+    __slots__ = ("task", "steering", "num_samples", "num_candidates", "deadline_s", "execute_steps", "debias", "seed", "skip_spread", "switch_delta", "anytime", "seam", "seam_weight", "speculate", "skip_score", "skip_carry", "trigger_k", "skip_budget")
     TASK_FIELD_NUMBER: _ClassVar[int]
     STEERING_FIELD_NUMBER: _ClassVar[int]
     NUM_SAMPLES_FIELD_NUMBER: _ClassVar[int]
@@ -38,6 +38,7 @@ class SessionOptions(_message.Message):
     SKIP_SCORE_FIELD_NUMBER: _ClassVar[int]
     SKIP_CARRY_FIELD_NUMBER: _ClassVar[int]
     TRIGGER_K_FIELD_NUMBER: _ClassVar[int]
+    SKIP_BUDGET_FIELD_NUMBER: _ClassVar[int]
     task: str
     steering: bool
     num_samples: int
@@ -55,7 +56,8 @@ class SessionOptions(_message.Message):
     skip_score: float
     skip_carry: bool
     trigger_k: int
-    def __init__(self, task: _Optional[str] = ..., steering: _Optional[bool] = ..., num_samples: _Optional[int] = ..., num_candidates: _Optional[int] = ..., deadline_s: _Optional[float] = ..., execute_steps: _Optional[int] = ..., debias: _Optional[bool] = ..., seed: _Optional[int] = ..., skip_spread: _Optional[float] = ..., switch_delta: _Optional[float] = ..., anytime: _Optional[bool] = ..., seam: _Optional[str] = ..., seam_weight: _Optional[float] = ..., speculate: _Optional[bool] = ..., skip_score: _Optional[float] = ..., skip_carry: _Optional[bool] = ..., trigger_k: _Optional[int] = ...) -> None: ...
+    skip_budget: int
+    def __init__(self, task: _Optional[str] = ..., steering: _Optional[bool] = ..., num_samples: _Optional[int] = ..., num_candidates: _Optional[int] = ..., deadline_s: _Optional[float] = ..., execute_steps: _Optional[int] = ..., debias: _Optional[bool] = ..., seed: _Optional[int] = ..., skip_spread: _Optional[float] = ..., switch_delta: _Optional[float] = ..., anytime: _Optional[bool] = ..., seam: _Optional[str] = ..., seam_weight: _Optional[float] = ..., speculate: _Optional[bool] = ..., skip_score: _Optional[float] = ..., skip_carry: _Optional[bool] = ..., trigger_k: _Optional[int] = ..., skip_budget: _Optional[int] = ...) -> None: ...
 
 class SessionLimits(_message.Message):
     __slots__ = ("payload", "max_num_samples", "max_num_candidates", "min_deadline_s", "max_deadline_s", "idle_timeout_s")
@@ -224,13 +226,15 @@ class EndSessionRequest(_message.Message):
     def __init__(self, session_id: _Optional[str] = ..., outcome: _Optional[_Union[Outcome, str]] = ...) -> None: ...
 
 class EndSessionResponse(_message.Message):
-    __slots__ = ("session_id", "steps", "fallbacks", "dropped_observations")
+    __slots__ = ("session_id", "steps", "fallbacks", "dropped_observations", "flagged")
     SESSION_ID_FIELD_NUMBER: _ClassVar[int]
     STEPS_FIELD_NUMBER: _ClassVar[int]
     FALLBACKS_FIELD_NUMBER: _ClassVar[int]
     DROPPED_OBSERVATIONS_FIELD_NUMBER: _ClassVar[int]
+    FLAGGED_FIELD_NUMBER: _ClassVar[int]
     session_id: str
     steps: int
     fallbacks: int
     dropped_observations: int
-    def __init__(self, session_id: _Optional[str] = ..., steps: _Optional[int] = ..., fallbacks: _Optional[int] = ..., dropped_observations: _Optional[int] = ...) -> None: ...
+    flagged: int
+    def __init__(self, session_id: _Optional[str] = ..., steps: _Optional[int] = ..., fallbacks: _Optional[int] = ..., dropped_observations: _Optional[int] = ..., flagged: _Optional[int] = ...) -> None: ...
