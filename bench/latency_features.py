@@ -132,6 +132,11 @@ def arms(
     return {n: table[n] for n in names}
 
 
+def uses_model(chosen: dict[str, tuple[bool, dict[str, Any]]]) -> bool:
+    """Whether an arm's sessions ask for the learned trigger (the server then loads ``--skip-model``)."""
+    return any(opts.get("skip_score", 0) > 0 for _, opts in chosen.values())
+
+
 def _unit(text: str) -> float | None:
     """``text`` as a number in (0, 1], else None."""
     try:
@@ -313,9 +318,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # The learned trigger is the server's (steering.skip_model); only a skip@model arm's sessions use it.
     settings = load_settings(
-        overrides=[f"steering.skip_model={Path(args.skip_model).resolve()}"]
-        if "skip@model" in chosen
-        else None
+        overrides=[f"steering.skip_model={Path(args.skip_model).resolve()}"] if uses_model(chosen) else None
     )
     st = settings.steering
     hz = args.control_hz or settings.policy.control_hz

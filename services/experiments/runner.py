@@ -371,7 +371,13 @@ def run_jobs(
 
 
 def _indexed_run(item: tuple[int, Job]) -> tuple[int, EpisodeResult]:
-    return item[0], _run(item[1])
+    try:
+        return item[0], _run(item[1])
+    except Exception as exc:
+        # The pool pickles what a worker raises: a gRPC error holds locks and would arrive as a pickling
+        # error that hides its status and message.
+        job = item[1]
+        raise RuntimeError(f"{job.task} ic {job.ic} seed {job.seed}: {type(exc).__name__}: {exc}") from None
 
 
 def _close_worker() -> None:

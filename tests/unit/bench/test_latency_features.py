@@ -72,7 +72,11 @@ def _report(path, capacity, skipped, points=None):
 def test_the_learned_trigger_arm_asks_for_the_models_own_threshold(tmp_path):
     got = latency_features.arms(["skip@model"])  # the committed model
     assert 0 < got["skip@model"][1]["skip_score"] < 1 and got["skip@model"][0] is True
-    # +sP: another threshold of the same model; with +bB, a budget too
+    assert latency_features.uses_model(got) and not latency_features.uses_model(
+        latency_features.arms(["skip@3.2"])
+    )
+    # +sP: another threshold of the same model; with +bB, a budget too (the server still loads the model)
+    assert latency_features.uses_model(latency_features.arms(["skip@model+s0.12+b3"]))
     assert latency_features.arms(["skip@model+s0.12+b3"])["skip@model+s0.12+b3"] == (
         True,
         {"skip_score": 0.12, "skip_budget": 3},

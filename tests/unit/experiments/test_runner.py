@@ -66,3 +66,26 @@ def test_every_steering_option_a_session_can_ask_for_reaches_a_remote_robots_ses
     assert askable - {"steering", "seed", "execute_steps", "debias"} <= set(_REMOTE_OPTIONS)
     assert "skip_score" in _REMOTE_OPTIONS
     assert "speculate" in _REMOTE_OPTIONS  # a session option the steerer does not see (the pipeline does)
+
+
+def test_a_workers_error_reaches_the_pool_picklable_naming_the_episode(monkeypatch):
+    import pickle
+    import threading
+
+    import pytest
+
+    from services.experiments import runner
+
+    class HoldsALock(Exception):  # as a gRPC error does: the pool could not send it back
+        def __init__(self) -> None:
+            super().__init__("INVALID_ARGUMENT: options.skip_score")
+            self.lock = threading.RLock()
+
+    def fail(job):
+        raise HoldsALock()
+
+    monkeypatch.setattr(runner, "_run", fail)
+    with pytest.raises(RuntimeError) as e:
+        runner._indexed_run((0, Job("push-v3", 7, 2)))
+    text = str(pickle.loads(pickle.dumps(e.value)))
+    assert text == "push-v3 ic 7 seed 2: HoldsALock: INVALID_ARGUMENT: options.skip_score"
