@@ -40,6 +40,18 @@ async def _settle(svc: SteeringService, timeout: float = 5.0) -> None:
         await asyncio.sleep(0.01)
 
 
+async def _drive(svc: SteeringService, sid: str, steps: int, noise: float) -> list:
+    """A robot executing each reply, its next observation off the prediction by ``noise``."""
+    obs = dataclasses.replace(observation(0), images={})
+    replies = []
+    for _ in range(steps):
+        reply = await svc.step(sid, obs)
+        replies.append(reply)
+        await _settle(svc)
+        obs = robot_next(obs, reply.result.actions, reply.result.execute_steps, noise=noise)
+    return replies
+
+
 def test_hit_with_noise_under_tolerance_miss_beyond_it_equals_a_fresh_plan():
     async def main():
         svc = service()
@@ -232,13 +244,8 @@ def test_a_session_whose_speculations_keep_missing_stops_speculating_but_probes(
         steerer = Steerer(SeededStatePolicy(), PredictingWorldModel(), ValueCritic())
         svc = SteeringService(steerer, MemorySessionStore(60), s.model_copy(update={"steering": st}))
         sid = (await svc.open_session({"task": "push", "speculate": True})).session_id
-        obs = dataclasses.replace(observation(0), images={})
-        seen = []
-        for _ in range(10):
-            reply = await svc.step(sid, obs)
-            seen.append((reply.speculation.result, reply.speculation.reason))
-            await _settle(svc)
-            obs = robot_next(obs, reply.result.actions, reply.result.execute_steps, noise=0.5)  # always off
+        replies = await _drive(svc, sid, 10, noise=0.5)  # always off
+        seen = [(r.speculation.result, r.speculation.reason) for r in replies]
         gated = ("none", "low_hit_rate")
         assert seen[:5] == [("none", "first_step")] + [("miss", "state")] * 4, seen
         assert seen[5:8] == [gated] * 3, seen  # 4 checked, none hit: seqs 5-7 plan only afresh
@@ -253,13 +260,7 @@ def test_a_speculation_spends_the_sessions_skip_budget_as_the_fresh_plan_would()
         svc = service()
         opts = {"task": "push", "speculate": True, "seed": 3, "skip_spread": 1e9, "skip_budget": 1}
         sid = (await svc.open_session(opts)).session_id
-        obs = dataclasses.replace(observation(0), images={})
-        got = []
-        for _ in range(3):
-            reply = await svc.step(sid, obs)
-            got.append((reply.speculation.result, reply.result.selection))
-            await _settle(svc)
-            obs = robot_next(obs, reply.result.actions, reply.result.execute_steps, noise=0.001)
+        got = [(r.speculation.result, r.result.selection) for r in await _drive(svc, sid, 3, noise=0.001)]
         # the first step spends the budget; the speculations made after it plan in full, and hit
         assert got == [("none", "skipped"), ("hit", ""), ("hit", "")]
         assert (await svc.end_session(sid)).flagged == 1
