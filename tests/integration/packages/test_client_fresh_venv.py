@@ -93,5 +93,5 @@ def test_wheel_in_a_fresh_venv_drives_a_session(tmp_path, loop_thread):  # noqa:
     out = json.loads(run.stdout)
     assert out["torch"] is False and out["ray"] is False
     assert out["shape"] == [8, 4] and out["steps"] == [[8, 4], [8, 4]] and out["streamed"] == 2
-    assert out["totals"] == {"steps": 3, "fallbacks": 0, "dropped_observations": 0}
-    assert out["aio"] == [False, 1, {"steps": 2, "fallbacks": 0, "dropped_observations": 0}]
+    assert out["totals"] == {"steps": 3, "fallbacks": 0, "dropped_observations": 0, "flagged": 0}
+    assert out["aio"] == [False, 1, {"steps": 2, "fallbacks": 0, "dropped_observations": 0, "flagged": 0}]
