@@ -47,7 +47,7 @@ from services.common.deadlines import WouldMissDeadline
 from services.common.types import Observation
 from services.orchestrator.anytime import arrivals
 from services.orchestrator.bounded import Interrupted, bounded, check_frames
-from services.orchestrator.choice import carried, conservative, fps_spread, in_k, seam_distances, seam_winner
+from services.orchestrator.choice import carried, conservative, in_k, seam_distances, seam_winner
 from services.orchestrator.pacing import Pacer
 from services.orchestrator.selection import (
     TournamentResult,
@@ -123,7 +123,7 @@ class Steerer:
         dist = chunk_distances(samples, weights)
         idx = farthest_point_sample(samples, opt.num_candidates, weights, dist)
         cands = samples[idx]
-        spread = fps_spread(cands, weights)
+        spread = float(dist[np.ix_(idx, idx)].max())  # fps_spread, read off the matrix FPS picked from
         seams = seam_distances(cands, previous, weights) if opt.seam != "off" else None
         timings["fps"] = (self._clock() - t) * 1e3
         known: dict[str, Any] = dict(idx=idx, cands=cands, fps_spread=spread, seam_distances=seams)
