@@ -45,7 +45,7 @@ class SteeringSettings(_Section):
     # Off by default: it only pays on a loaded multi-robot node (on in the GPU deploy configs).
     pace: bool = False
     pace_window: int = Field(8, ge=1, le=1024)
-    # Issue 19's steering options; each is off by default (today's behaviour) until measured.
+    # Issue 19's steering options; each is off by default, chosen by measurement (docs/steering.md, "Defaults").
     # Adaptive trigger: skip the world model and critic when the K FPS candidates' spread (their largest
     # pairwise distance in FPS's weighted joint space) is below this; candidate 0 is returned, "skipped".
     skip_spread: float = Field(0.0, ge=0)

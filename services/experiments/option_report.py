@@ -18,6 +18,7 @@ from services.orchestrator.choice import SEAM_MODES
 # The steering settings an arm may set for itself (the rest are the run's, from the settings).
 ARM_OPTIONS = (
     "skip_spread",
+    "skip_score",
     "skip_carry",
     "trigger_k",
     "skip_budget",

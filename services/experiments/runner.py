@@ -22,6 +22,7 @@ from services.episodes.smoothness import seam_jerk
 from services.experiments.success import finite_or_none
 from services.orchestrator.session_options import SESSION_OPTIONS
 from services.orchestrator.step import StepOptions
+from services.orchestrator.trigger import TriggerModel
 from services.sim.tasks import FRAME_STRIDE
 
 
@@ -58,6 +59,8 @@ class RunSpec:
     worldmodel_backend: str = "sim"
     worldmodel_path: str = ""
     diagnose: bool = True
+    # The learned trigger (steering.skip_model) that arms with skip_score > 0 skip by; "" = none.
+    skip_model: str = ""
     torch_threads: int = 1
     # selector "remote": the orchestrator's address and token, whether sessions steer, and the client's
     # per-step deadline (the server's own step deadline is the session's deadline_s).
@@ -136,7 +139,9 @@ def _init(spec: RunSpec) -> None:
 
     torch.set_num_threads(spec.torch_threads)
     _W["policy"] = make_policy("diffusion", spec.policy_path)
-    _W["options"] = StepOptions(**spec.options)
+    _W["options"] = StepOptions(
+        **spec.options, trigger=TriggerModel.load(spec.skip_model) if spec.skip_model else None
+    )
     if spec.selector == "oracle" or (
         spec.selector == "critic" and (spec.worldmodel_backend == "sim" or spec.diagnose)
     ):

@@ -27,7 +27,7 @@ from typing import Any
 
 from services.critic.named import is_critic_folder, parse_named
 from services.experiments.arms import Arm, parse_arm, parse_worldmodel, with_model_defaults
-from services.experiments.option_report import parse_arm_set
+from services.experiments.option_report import ARM_OPTIONS, parse_arm_set
 from services.sim.tasks import DEFAULT_TASKS, EVAL_ICS
 
 
@@ -71,9 +71,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="NAME.KEY=VALUE",
-        help="a steering option for one arm only (issue 19's skip_spread, switch_delta, anytime, seam, "
-        "seam_weight; or debias, num_samples, num_candidates), e.g. trigger.skip_spread=0.5; "
-        "repeatable. The other arms keep the settings' (--set steering.KEY=VALUE)",
+        help=f"a steering option for one arm only ({', '.join(ARM_OPTIONS)}), e.g. trigger.skip_spread=0.5; "
+        "repeatable. The other arms keep the settings' (--set steering.KEY=VALUE); skip_score needs "
+        "--set steering.skip_model=PATH",
     )
     p.add_argument("--no-oracle", action="store_true", help="skip the best-of-K oracle")
     p.add_argument(
@@ -149,6 +149,7 @@ def evaluate(
         "gripper_weight": st.gripper_weight,
         "debias": st.debias,
         "skip_spread": st.skip_spread,
+        "skip_score": st.skip_score,
         "skip_carry": st.skip_carry,
         "trigger_k": st.trigger_k,
         "skip_budget": st.skip_budget,
@@ -174,6 +175,8 @@ def evaluate(
         plan.append(("oracle", RunSpec(selector="oracle", **common)))
     for name, arm in arms.items():
         own = {**common, "options": {**options, **arm_options.get(name, {})}}
+        if own["options"]["skip_score"] > 0:
+            own["skip_model"] = st.skip_model
         plan.append(
             (
                 name,
@@ -332,6 +335,13 @@ def run(args: argparse.Namespace, settings: Any) -> int:
         arm_options = with_model_defaults(
             arms, parse_arm_set(args.arm_set, list(arms)), settings.steering.model_fields_set
         )
+        needs_model = [
+            n for n, o in arm_options.items() if o.get("skip_score", settings.steering.skip_score) > 0
+        ]
+        if needs_model and not settings.steering.skip_model:
+            raise ValueError(
+                f"--arm-set {needs_model[0]}.skip_score: needs a trigger model (--set steering.skip_model=PATH)"
+            )
     except ValueError as exc:
         print(f"{err}: {exc}", file=sys.stderr)
         return 2

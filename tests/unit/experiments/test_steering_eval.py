@@ -58,3 +58,48 @@ def test_mean_se_is_over_seeds_of_the_task_mean():
     # seed 0: both tasks solved (mean 1.0); seed 1: one of two (0.5) -> se = std([1, .5], ddof=1) / sqrt(2)
     eps = [ep("a", 0, True), ep("b", 0, True), ep("a", 1, True), ep("b", 1, False)]
     assert mean_se(eps, ["a", "b"]) == pytest.approx(0.25)
+
+
+def _run_eval(argv, overrides):
+    import argparse
+
+    from services.common.settings import load_settings
+    from services.experiments.steering_eval import add_arguments, run
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    return run(p.parse_args(argv), load_settings(overrides=overrides, environ={}))
+
+
+def test_an_arm_asking_for_the_learned_trigger_on_a_run_without_a_model_is_refused_naming_it(
+    capsys, tmp_path
+):
+    argv = [
+        "--arm",
+        "gate=services/assets/critic@sim",
+        "--arm-set",
+        "gate.skip_score=0.1",
+        "--out",
+        str(tmp_path),
+    ]
+    assert _run_eval(argv, []) == 2
+    err = capsys.readouterr().err
+    assert "gate.skip_score" in err and "steering.skip_model" in err and "Traceback" not in err
+    assert not list(tmp_path.iterdir())  # refused before any episode ran
+
+
+def test_a_worker_steers_with_the_trigger_model_its_arm_asks_for():
+    from services.experiments import runner
+    from services.experiments.runner import RunSpec
+
+    model = "services/assets/trigger_draw_gripper.json"
+    spec = RunSpec(policy_path="services/assets/policy", options={"skip_score": 0.1}, skip_model=model)
+    try:
+        runner._init(spec)
+        opts = runner._W["options"]
+        assert opts.skip_score == 0.1 and opts.trigger is not None
+        assert opts.trigger.features == ("n_p50", "state[3]", "replan")
+        runner._init(RunSpec(policy_path="services/assets/policy"))
+        assert runner._W["options"].trigger is None
+    finally:
+        runner._W.clear()
