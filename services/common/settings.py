@@ -74,7 +74,8 @@ class SteeringSettings(_Section):
     # Conservative switch: leave candidate 0 only for a winner with P(beats candidate 0) >= 0.5 + this.
     switch_delta: float = Field(0.0, ge=0, le=0.5)
     # Anytime tournament: at the world model's cut-off, vote among the candidates whose frames arrived
-    # (candidate 0 among them), with a world model that returns them one by one (IncrementalWorldModel).
+    # (any two, candidate 0 among them or not), with a world model that returns them one by one
+    # (IncrementalWorldModel).
     anytime: bool = False
     # Seam-aware selection: the distance of each candidate's first actions to the previous chunk's
     # not-yet-executed tail breaks vote ties ("tiebreak") or is subtracted from the votes ("weight",

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from services.episodes.smoothness import seam_jerk
+from services.experiments.slow_replicas import SlowReplicas, SlowReplicaWorldModel, episode_counts
 from services.experiments.success import finite_or_none
 from services.orchestrator.session_options import SESSION_OPTIONS
 from services.orchestrator.step import StepOptions
@@ -61,6 +62,8 @@ class RunSpec:
     diagnose: bool = True
     # The learned trigger (steering.skip_model) that arms with skip_score > 0 skip by; "" = none.
     skip_model: str = ""
+    # selector "critic": its world model behind replicas some of which are slow (the anytime measurement).
+    slow_replicas: SlowReplicas | None = None
     torch_threads: int = 1
     # selector "remote": the orchestrator's address and token, whether sessions steer, and the client's
     # per-step deadline (the server's own step deadline is the session's deadline_s).
@@ -103,6 +106,11 @@ class EpisodeResult:
     seam_jerk: float | None = None
     skipped: int = 0
     partial: int = 0
+    without_base: int = 0  # partial tournaments candidate 0 was not voted in
+    # A world model behind slow replicas (RunSpec.slow_replicas): re-plans with a request on a slow
+    # replica, and re-plans that fell back although at least two requests went to fast ones.
+    slow_steps: int = 0
+    fell_back_with_two_fast: int = 0
     reduced: int = 0  # tournaments the trigger made smaller (trigger_k)
     predicted: int = 0  # candidates the world model was asked for (its videos, on a video model)
     kept_base: int = 0
@@ -150,6 +158,10 @@ def _init(spec: RunSpec) -> None:
         _W["truth"] = SimWorldModel(camera=spec.camera, size=spec.size, workers=0)
     if spec.selector == "critic":
         _W["wm"] = _W["truth"] if spec.worldmodel_backend == "sim" else _learned_worldmodel(spec)
+        if spec.slow_replicas is not None:
+            _W["wm"] = SlowReplicaWorldModel(_W["wm"], spec.slow_replicas)
+            if not spec.diagnose:  # the wrapper is not the truth: no second simulation per step
+                _W.pop("truth", None)
         from services.common.capabilities import CameraCheckedCritic
         from services.critic.factory import make_critic
 
@@ -287,6 +299,8 @@ def _run(job: Job) -> EpisodeResult:
     res = replace(_summarise(job, spec.selector, ep), wall_s=time.perf_counter() - t0)
     if hasattr(choose, "fallback_reasons"):
         res = replace(res, fallback_reasons=dict(choose.fallback_reasons))
+    if isinstance(_W.get("wm"), SlowReplicaWorldModel):
+        res = replace(res, **episode_counts(_W["wm"].take_routes(), ep.extras.get("fallback", ())))
     return res
 
 
@@ -322,7 +336,7 @@ def _summarise(job: Job, selector: str, ep: Any) -> EpisodeResult:
         },
         **{
             k: int(np.sum(x[k]))
-            for k in ("skipped", "partial", "reduced", "predicted", "kept_base")
+            for k in ("skipped", "partial", "without_base", "reduced", "predicted", "kept_base")
             if k in x
         },
         **_speculation(x),

@@ -100,6 +100,7 @@ class SteeredSelector:
         self._loop = asyncio.new_event_loop()
         self._tail: np.ndarray | None = None  # what the robot did not execute of the last chunk (seam)
         self._flagged = 0  # the episode's steps a trigger flagged (the skip budget's count, as a session's)
+        self.fallback_reasons: dict[str, int] = {}
 
     def __call__(self, obs: Observation) -> tuple[np.ndarray, dict[str, np.ndarray]]:
         self._seeded.next_seed = replan_seed(self.seed, self.ic, obs.task, obs.seq)
@@ -107,6 +108,8 @@ class SteeredSelector:
         opt = self.steerer.options.with_(flagged_so_far=self._flagged)
         res = self._loop.run_until_complete(self.steerer.step(sent, opt, previous=self._tail))
         self._flagged += int(res.flagged)
+        if res.fallback:
+            self.fallback_reasons[res.fallback_reason] = self.fallback_reasons.get(res.fallback_reason, 0) + 1
         self._tail = res.actions[res.execute_steps :] if wants_tail(opt.seam, opt.skip_carry) else None
         k = opt.num_candidates
         record: dict[str, np.ndarray] = {
@@ -125,6 +128,8 @@ class SteeredSelector:
                 0 if res.candidates is None else len(res.candidates),
                 len(res.arrived),
             ),
+            # a partial vote candidate 0 (the base draw) was not in: its request was late or failed
+            "without_base": np.bool_(res.selection == "partial" and 0 not in res.arrived),
         }
         last = None
         if isinstance(self._wm, _OutcomeRecorder):

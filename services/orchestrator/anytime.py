@@ -12,11 +12,11 @@ from typing import Any
 
 
 async def arrivals(
-    parts: Sequence[Awaitable[Any]], timeout_s: float, required: int = 0
+    parts: Sequence[Awaitable[Any]], timeout_s: float, need: int = 0
 ) -> tuple[dict[int, Any], dict[int, BaseException]]:
     """Await ``parts`` (one per candidate) for at most ``timeout_s`` seconds: ``(results, errors)`` by
-    position, what had not answered by then cancelled and in neither. Part ``required`` (candidate 0:
-    no vote without the base draw) failing ends the wait at once, since nothing can be voted on."""
+    position, what had not answered by then cancelled and in neither. Once so many failed that fewer
+    than ``need`` can still arrive (a vote needs two), the wait ends at once: nothing can be voted on."""
     tasks = {asyncio.ensure_future(p): i for i, p in enumerate(parts)}
     results: dict[int, Any] = {}
     errors: dict[int, BaseException] = {}
@@ -37,7 +37,7 @@ async def arrivals(
                     results[tasks[t]] = t.result()
                 else:
                     errors[tasks[t]] = exc
-            if required in errors:
+            if len(results) + len(pending) < need:
                 break
     finally:  # the deadline passed, candidate 0 failed, or the step itself was cancelled
         for t in pending:

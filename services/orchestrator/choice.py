@@ -80,18 +80,22 @@ def seam_winner(result: TournamentResult, distances: np.ndarray | None, mode: st
 
 
 def switch_margin(pairwise: np.ndarray, winner: int) -> float:
-    """P(``winner`` beats candidate 0) - 0.5; 0 when candidate 0 is the winner."""
-    return 0.0 if winner == 0 else float(pairwise[winner, 0]) - 0.5
+    """P(``winner`` beats candidate 0) - 0.5; 0 when candidate 0 is the winner or was not voted on (a
+    partial tournament without it)."""
+    p = 0.5 if winner == 0 else float(pairwise[winner, 0])
+    return p - 0.5 if np.isfinite(p) else 0.0
 
 
 def conservative(pairwise: np.ndarray, winner: int, delta: float) -> tuple[int, float, bool]:
     """The conservative switch: ``(chosen, margin, kept_base)``. Leaving candidate 0 (the base draw)
     swaps a known sample for the critic's pick; with ``delta`` > 0 that takes a winner that beats
-    candidate 0 with P >= 0.5 + delta (``pairwise`` is already debiased when debiasing is on). ``delta``
-    0 is off: the tournament's winner stands, even one that lost its own duel with candidate 0 (a vote
-    cycle), as before the switch existed."""
+    candidate 0 with P >= 0.5 + delta (``pairwise`` is already debiased when debiasing is on), so a
+    winner of a vote candidate 0 was not in cannot show it and candidate 0 is kept. ``delta`` 0 is off:
+    the tournament's winner stands, even one that lost its own duel with candidate 0 (a vote cycle), as
+    before the switch existed."""
     margin = switch_margin(pairwise, winner)
-    kept = delta > 0 and winner != 0 and margin < delta
+    unjudged = winner != 0 and not np.isfinite(pairwise[winner, 0])
+    kept = delta > 0 and winner != 0 and (margin < delta or unjudged)
     return (0 if kept else winner), margin, kept
 
 

@@ -294,8 +294,10 @@ class Steerer:
     ) -> tuple[Any, tuple[int, ...]]:
         """The anytime world-model stage: the candidates' frames as they arrive, until the cut-off that
         leaves the critic its usual time (a quarter of what is left before the critic has been timed).
-        Without candidate 0, or with fewer than two candidates in, there is nothing to vote on: candidate
-        0's error, else another's, else TimeoutError (the step's fallback)."""
+        Any two that arrived make a vote, candidate 0 among them or not (a slow replica holding the base
+        draw must not cost the step: the others are draws of the same policy). With fewer than two in
+        there is nothing to vote on: candidate 0's error, else another's, else TimeoutError (the step's
+        fallback)."""
         wm = cast(IncrementalWorldModel, self.worldmodel)
         left = deadline - self._clock()
         # Never under a tenth of what is left: the join, the thread hops and a loaded host cost time too.
@@ -303,8 +305,9 @@ class Steerer:
         reserve = max(timed, 0.1 * left) if self._critic_s > 0 else 0.25 * left
         cutoff = max(0.0, left - reserve)
         parts = wm.predict_each(obs, cands, deadline_s=cutoff if opt.shed else None)
-        got, errors = await arrivals(parts, cutoff, required=0)
-        if 0 not in got or len(got) < min(2, len(cands)):
+        need = min(2, len(cands))
+        got, errors = await arrivals(parts, cutoff, need=need)
+        if len(got) < need:
             if errors:
                 raise errors.get(0, next(iter(errors.values())))
             raise TimeoutError

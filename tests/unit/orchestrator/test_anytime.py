@@ -35,13 +35,13 @@ def test_what_arrives_by_the_cut_off_is_kept_and_the_rest_cancelled():
     assert got == {0: 0, 2: 2} and list(errors) == [3] and cancelled == [1] and 0.15 < took < 1.0
 
 
-def test_all_in_ends_the_wait_at_once_and_a_failing_required_part_too():
+def test_all_in_ends_the_wait_at_once_and_so_do_failures_that_leave_too_few_to_vote():
     async def main():
         t = time.monotonic()
         got, _ = await arrivals([_after(0.0, 0), _after(0.01, 1)], 5.0)
         fast = time.monotonic() - t
         t = time.monotonic()
-        got2, errors = await arrivals([_after(0.0, 0, fail=True), _after(5.0, 1)], 5.0, required=0)
+        got2, errors = await arrivals([_after(0.0, 0, fail=True), _after(5.0, 1)], 5.0, need=2)
         return got, fast, got2, errors, time.monotonic() - t
 
     got, fast, got2, errors, failed_after = run(main())

@@ -64,6 +64,14 @@ def test_conservative_switch_keeps_candidate_0_unless_the_winner_beats_it_by_del
     assert conservative(cycle, 1, 1e-6)[0] == 0  # 1 lost its own duel with 0: kept once the switch is on
 
 
+def test_a_winner_of_a_vote_candidate_0_was_not_in_is_taken_only_with_the_switch_off():
+    sub = tournament(np.array([[0.5, 0.2, 0.4], [0.8, 0.5, 0.7], [0.6, 0.3, 0.5]]))
+    pairwise = in_k(sub, (1, 2, 3), 4).pairwise  # candidate 0's frame never arrived: NaN against it
+    assert switch_margin(pairwise, 2) == 0.0  # no margin to report, not NaN
+    assert conservative(pairwise, 2, 0.0) == (2, 0.0, False)
+    assert conservative(pairwise, 2, 0.1) == (0, 0.0, True)
+
+
 def test_a_partial_tournament_is_put_back_in_the_k_candidates_places():
     sub = tournament(np.array([[0.5, 0.2, 0.4], [0.8, 0.5, 0.7], [0.6, 0.3, 0.5]]))  # winner: sub index 1
     full = in_k(sub, (0, 2, 3), 5)

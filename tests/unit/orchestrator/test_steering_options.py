@@ -186,15 +186,29 @@ def test_all_arrived_is_a_full_tournament():
     assert res.selection == "" and res.arrived == () and value(res) == pytest.approx(0.9)
 
 
+@pytest.mark.parametrize("fail", [(), {0}])
+def test_a_late_or_failed_candidate_0_costs_its_vote_not_the_step(fail):
+    # its replica is slow (or dead): the other four are draws of the same policy, and they arrived
+    delays = [0.0] * 5 if fail else [30.0, 0.0, 0.0, 0.0, 0.0]
+    st = Steerer(FixedPolicy(VALUES), SlowForSomeWorldModel(delays, fail=fail), Critic())
+    res = step(st, num_samples=5, num_candidates=5, anytime=True, deadline_s=0.6)
+    assert not res.fallback and res.selection == "partial" and res.arrived == (1, 2, 3, 4)
+    assert value(res) == pytest.approx(0.9) and np.isnan(res.result.votes[0])
+    assert res.switch_margin == 0.0 and not res.kept_base  # nothing to measure against candidate 0
+    # the conservative switch cannot show the winner beats candidate 0, so it keeps it
+    kept = step(st, num_samples=5, num_candidates=5, anytime=True, deadline_s=0.6, switch_delta=0.1)
+    assert kept.kept_base and kept.chosen_index == 0 and not kept.fallback and kept.selection == "partial"
+
+
 @pytest.mark.parametrize(
     "delays, fail, reason",
     [
-        ([30.0, 0.0, 0.0, 0.0, 0.0], (), "world_model_deadline"),  # candidate 0 late: nothing to vote against
         ([0.0, 30.0, 30.0, 30.0, 30.0], (), "world_model_deadline"),  # only candidate 0 in: no vote
-        ([0.0] * 5, {0}, "world_model_error"),  # candidate 0's own error, at once
+        ([30.0, 30.0, 30.0, 30.0, 0.0], (), "world_model_deadline"),  # only candidate 4 in
+        ([0.0, 0.0, 0.0, 0.0, 30.0], {0, 1, 2, 3}, "world_model_error"),  # four died: at once
     ],
 )
-def test_without_candidate_0_or_a_second_candidate_the_step_falls_back(delays, fail, reason):
+def test_with_fewer_than_two_candidates_in_the_step_falls_back(delays, fail, reason):
     wm = SlowForSomeWorldModel(delays, fail=fail)
     st = Steerer(FixedPolicy(VALUES), wm, Critic())
     t = time.monotonic()
