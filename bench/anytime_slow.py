@@ -98,10 +98,8 @@ def plot(report: dict[str, Any], path: Path) -> None:
     b.set_title("what the re-plans became")
     b.legend(fontsize=8)
     s = report["setup"]
-    fig.suptitle(
-        f"anytime tournament, {s['slow']} of {s['replicas']} world-model replicas slow "
-        f"({s['delay_s']} s late), step deadline {s['deadline_s']} s"
-    )
+    title = f"anytime tournament, {s['slow']} of {s['replicas']} world-model replicas slow ({s['delay_s']} s late)"
+    fig.suptitle(f"{title}, step deadline {s['deadline_s']} s")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -115,9 +113,9 @@ def main(argv: list[str] | None = None) -> int:
     from services.sim.tasks import DEFAULT_TASKS, EVAL_ICS
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--tasks", nargs="*", default=list(DEFAULT_TASKS))
-    p.add_argument("--ics", type=int, default=10, help="held-out ICs per task")
     p.add_argument("--first-ic", type=int, default=EVAL_ICS.start)
+    p.add_argument("--ics", type=int, default=10, help="held-out ICs per task, from --first-ic")
+    p.add_argument("--tasks", nargs="*", default=list(DEFAULT_TASKS))
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--first-seed", type=int, default=0)
     p.add_argument("--replicas", type=int, default=5)
