@@ -39,7 +39,7 @@ async def arrivals(
                     errors[tasks[t]] = exc
             if len(results) + len(pending) < need:
                 break
-    finally:  # the deadline passed, candidate 0 failed, or the step itself was cancelled
+    finally:  # the deadline passed, too many failed for a vote, or the step itself was cancelled
         for t in pending:
             t.cancel()
         if pending:
