@@ -13,31 +13,20 @@ import anytime_slow  # noqa: E402
 from services.experiments.runner import EpisodeResult  # noqa: E402
 
 
-def _ep(success, replans, fallbacks=0, partial=0, without_base=0, slow=0, two_fast=0, reasons=None):
+def _ep(success, replans, fallbacks=0, reasons=None, **counts):
+    """An episode's result with ``counts`` (EpisodeResult's own names: partial, slow_steps, ...)."""
     return EpisodeResult(
-        task="push-v3",
-        ic=100,
-        seed=0,
-        selector="critic",
-        success=success,
-        length=10,
-        first_success=None,
-        replans=replans,
-        fallbacks=fallbacks,
-        partial=partial,
-        without_base=without_base,
-        slow_steps=slow,
-        fell_back_with_two_fast=two_fast,
-        fallback_reasons=reasons or {},
-        wall_s=2.0 * replans,
-    )
+        "push-v3", 100, 0, "critic", success, 10, None, replans, fallbacks,
+        fallback_reasons=reasons or {}, wall_s=2.0 * replans, **counts,
+    )  # fmt: skip
 
 
 def test_the_summary_is_per_episode_for_success_and_per_re_plan_for_the_rest():
+    late = {"world_model_deadline": 3}
     s = anytime_slow.summarise(
         [
-            _ep(True, 4, partial=2, without_base=1, slow=2),
-            _ep(False, 6, fallbacks=3, slow=4, two_fast=1, reasons={"world_model_deadline": 3}),
+            _ep(True, 4, partial=2, without_base=1, slow_steps=2),
+            _ep(False, 6, fallbacks=3, slow_steps=4, fell_back_with_two_fast=1, reasons=late),
         ]
     )
     assert s["episodes"] == 2 and s["success"] == 0.5 and s["se"] == pytest.approx(0.3536, abs=1e-4)
