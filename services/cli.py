@@ -183,7 +183,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not getattr(args, "_module", None):
         parser.print_help()
         return 2
-    from services.common.settings import load_settings
+    from services.common.settings import load_settings, settings_error
 
     config, command_config = args.config, getattr(args, "command_config", None)
     if config and command_config and config != command_config:
@@ -194,7 +194,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             config or command_config, args.overrides + getattr(args, "command_overrides", [])
         )
     except (ValueError, FileNotFoundError) as exc:
-        print(f"robocritic: bad settings: {exc}", file=sys.stderr)
+        print(f"robocritic: bad settings: {settings_error(exc)}", file=sys.stderr)
         return 2
     try:
         return int(importlib.import_module(args._module).run(args, settings) or 0)

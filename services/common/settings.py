@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 DEFAULT_ASSETS = Path(__file__).resolve().parents[1] / "assets"
@@ -279,11 +279,22 @@ class Settings(BaseSettings):
         return v
 
 
-def _parse_value(raw: str) -> Any:
+def _yaml(text: str, where: str) -> Any:
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:  # its own text spans lines and quotes the input: one line, the place
+        mark = getattr(exc, "problem_mark", None)
+        at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        raise ValueError(
+            f"{where} is not valid YAML ({getattr(exc, 'problem', None) or 'unreadable'}{at})"
+        ) from None
+
+
+def _parse_value(raw: str, where: str) -> Any:
     # Scalars stay strings (pydantic coerces "100" -> int, "true" -> bool, and keeps a token "0123" a
     # string); lists/mappings are written as YAML/JSON flow collections.
     text = raw.strip()
-    return yaml.safe_load(text) if text[:1] and text[:1] in "[{" else text
+    return _yaml(text, where) if text[:1] and text[:1] in "[{" else text
 
 
 def _set_dotted(tree: dict[str, Any], dotted: str, value: Any) -> None:
@@ -303,7 +314,7 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
         if "=" not in item:
             raise ValueError(f"override {item!r} must look like section.key=value")
         key, raw = item.split("=", 1)
-        _set_dotted(tree, key.strip(), _parse_value(raw))
+        _set_dotted(tree, key.strip(), _parse_value(raw, f"override {key.strip()}"))
     return tree
 
 
@@ -320,7 +331,7 @@ def _env_tree(environ: dict[str, str]) -> dict[str, Any]:
     for name, raw in environ.items():
         if name.startswith("ROBOCRITIC_") and "__" in name:
             dotted = name[len("ROBOCRITIC_") :].lower().replace("__", ".")
-            _set_dotted(tree, dotted, _parse_value(raw))
+            _set_dotted(tree, dotted, _parse_value(raw, f"environment variable {name}"))
     return tree
 
 
@@ -334,7 +345,7 @@ def load_settings(
         p = Path(path)
         if not p.is_file():
             raise FileNotFoundError(f"settings file not found: {p}")
-        loaded = yaml.safe_load(p.read_text()) or {}
+        loaded = _yaml(p.read_text(), f"settings file {p}") or {}
         if not isinstance(loaded, dict):
             raise ValueError(f"settings file {p} must hold a mapping at the top level")
         tree = loaded
@@ -343,3 +354,13 @@ def load_settings(
         tree = merge_trees(tree, overrides if isinstance(overrides, dict) else parse_overrides(overrides))
     # model_validate (not __init__) so BaseSettings does not read the environment a second time.
     return Settings.model_validate(tree)
+
+
+def settings_error(exc: Exception) -> str:
+    """One line for a command line: pydantic's own text spans lines and ends in a link; each error here
+    is its field and message."""
+    if isinstance(exc, ValidationError):
+        return "; ".join(
+            f"{'.'.join(str(part) for part in e['loc']) or 'settings'}: {e['msg']}" for e in exc.errors()
+        )
+    return " ".join(str(exc).split())

@@ -333,7 +333,7 @@ def run(args: argparse.Namespace, settings: Settings) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m services.loadtest.cli`` until ``robocritic loadtest`` is registered."""
-    from services.common.settings import load_settings
+    from services.common.settings import load_settings, settings_error
 
     p = argparse.ArgumentParser(
         prog="robocritic loadtest", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -345,7 +345,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         settings = load_settings(args.config, args.overrides)
     except (ValueError, FileNotFoundError) as exc:
-        print(f"robocritic loadtest: bad settings: {exc}", file=sys.stderr)
+        print(f"robocritic loadtest: bad settings: {settings_error(exc)}", file=sys.stderr)
         return 2
     return run(args, settings)
 

@@ -20,10 +20,22 @@ def test_help_lists_every_available_command():
     assert all(len(path) in (1, 2) for path, _, _ in COMMANDS)
 
 
-def test_bad_override_is_a_clear_cli_error(capsys):
-    assert main(["--set", "steering.num_samples=abc", "demo"]) == 2
+@pytest.mark.parametrize(
+    "argv, names",
+    [
+        (["--set", "steering.num_samples=abc"], "steering.num_samples"),
+        (["--set", "steering.num_candidates=-1", "--set", "steering.nonsense=1"], "steering.nonsense"),
+        (["--set", "steering.skip_spread_tasks={push-v3: ["], "override steering.skip_spread_tasks"),
+        (["--config", "BAD_YAML"], "is not valid YAML"),
+    ],
+)
+def test_bad_settings_are_one_line_naming_the_field(argv, names, capsys, tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("steering: [1,\n")
+    assert main([str(bad) if a == "BAD_YAML" else a for a in argv] + ["demo"]) == 2
     err = capsys.readouterr().err
-    assert "steering.num_samples" in err and "Traceback" not in err
+    assert names in err and "Traceback" not in err and "pydantic.dev" not in err
+    assert len(err.strip().splitlines()) == 1, err
 
 
 def test_settings_options_are_read_after_the_command_too(monkeypatch, tmp_path):

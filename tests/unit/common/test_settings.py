@@ -1,7 +1,7 @@
 import pytest
 from pydantic import ValidationError
 
-from services.common.settings import Settings, load_settings, parse_overrides
+from services.common.settings import Settings, load_settings, parse_overrides, settings_error
 
 
 def test_defaults_match_the_paper():
@@ -60,3 +60,21 @@ def test_malformed_override_and_missing_file(tmp_path):
     (tmp_path / "list.yaml").write_text("- 1\n")
     with pytest.raises(ValueError, match="mapping"):
         load_settings(tmp_path / "list.yaml", environ={})
+
+
+def test_malformed_yaml_is_a_value_error_naming_where_it_came_from(tmp_path):
+    (tmp_path / "bad.yaml").write_text("steering:\n  num_samples: [1,\n")
+    with pytest.raises(ValueError, match=r"settings file .*bad.yaml is not valid YAML .*line 3"):
+        load_settings(tmp_path / "bad.yaml", environ={})
+    with pytest.raises(ValueError, match="override steering.skip_spread_tasks is not valid YAML"):
+        load_settings(overrides=["steering.skip_spread_tasks={a: ["], environ={})
+    with pytest.raises(ValueError, match="environment variable ROBOCRITIC_STEERING__SKIP_SPREAD_TASKS"):
+        load_settings(environ={"ROBOCRITIC_STEERING__SKIP_SPREAD_TASKS": "{x"})
+
+
+def test_settings_error_is_one_line_per_field():
+    with pytest.raises(ValidationError) as e:
+        load_settings(overrides=["steering.num_candidates=-1", "orchestrator.grpc_port=70000"], environ={})
+    line = settings_error(e.value)
+    assert "\n" not in line and "pydantic.dev" not in line
+    assert "steering.num_candidates: " in line and "orchestrator.grpc_port: " in line
