@@ -110,12 +110,12 @@ def main(argv: list[str] | None = None) -> int:
     from services.experiments.protocol import DEFAULT_MAX_STEPS, max_steps_per_task
     from services.experiments.runner import RunSpec, jobs_for, run_jobs, to_dicts
     from services.experiments.slow_replicas import SlowReplicas
-    from services.sim.tasks import DEFAULT_TASKS, EVAL_ICS
+    from services.sim.tasks import DEFAULT_TASKS, EVAL_ICS, sim_task
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--first-ic", type=int, default=EVAL_ICS.start)
     p.add_argument("--ics", type=int, default=10, help="held-out ICs per task, from --first-ic")
-    p.add_argument("--tasks", nargs="*", default=list(DEFAULT_TASKS))
+    p.add_argument("--tasks", nargs="*", default=list(DEFAULT_TASKS), type=sim_task)
     p.add_argument("--seeds", type=int, default=1)
     p.add_argument("--first-seed", type=int, default=0)
     p.add_argument("--replicas", type=int, default=5)

@@ -31,10 +31,10 @@ sys.path.insert(0, str(REPO))  # this checkout's services, whichever is installe
 
 
 def main(argv: list[str] | None = None) -> int:
-    from services.sim.tasks import DEFAULT_TASKS
+    from services.sim.tasks import DEFAULT_TASKS, sim_task
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--tasks", nargs="*", default=list(DEFAULT_TASKS))
+    p.add_argument("--tasks", nargs="*", default=list(DEFAULT_TASKS), type=sim_task)
     p.add_argument("--ics", nargs=2, type=int, default=[100, 102], metavar=("START", "STOP"))
     p.add_argument("--num-samples", type=int, default=100)
     p.add_argument("--num-candidates", type=int, default=5)

@@ -251,10 +251,10 @@ def plot(report: dict[str, Any], path: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from services.sim.tasks import DEFAULT_TASKS, EVAL_ICS
+    from services.sim.tasks import DEFAULT_TASKS, EVAL_ICS, sim_task
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--tasks", nargs="*", default=list(DEFAULT_TASKS))
+    p.add_argument("--tasks", nargs="*", default=list(DEFAULT_TASKS), type=sim_task)
     p.add_argument("--ics", type=int, default=4, help="held-out ICs per task (from the evaluation block)")
     p.add_argument(
         "--first-ic", type=int, default=EVAL_ICS.start, help="the first of them (a selection block)"

@@ -226,10 +226,10 @@ def episode(job: tuple[str, int, int, int, int, str, str]) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from services.sim.tasks import DEFAULT_TASKS
+    from services.sim.tasks import DEFAULT_TASKS, sim_task
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--tasks", nargs="*", default=list(DEFAULT_TASKS))
+    p.add_argument("--tasks", nargs="*", default=list(DEFAULT_TASKS), type=sim_task)
     p.add_argument("--ics", nargs=2, type=int, default=[120, 130], metavar=("START", "STOP"))
     p.add_argument("--seeds", nargs="*", type=int, default=[0])
     p.add_argument("--num-samples", type=int, default=100)

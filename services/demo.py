@@ -27,7 +27,7 @@ from services.common.net import free_port
 from services.common.settings import Settings
 from services.critic.named import is_critic_folder
 from services.demo_report import plot, print_table, summarise  # noqa: F401  (the demo's report)
-from services.sim.tasks import DEFAULT_TASKS, EVAL_ICS
+from services.sim.tasks import DEFAULT_TASKS, EVAL_ICS, sim_task
 
 READY_PREFIX = "robocritic serve: ready"
 
@@ -40,7 +40,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--ics", type=int, default=6, help="initial conditions per task (from the evaluation block)"
     )
     p.add_argument("--seeds", type=int, default=2, help="policy seeds per initial condition")
-    p.add_argument("--tasks", nargs="*", default=list(DEFAULT_TASKS))
+    p.add_argument("--tasks", nargs="*", default=list(DEFAULT_TASKS), type=sim_task)
     p.add_argument("--robots", type=int, default=2, help="simulated robots (client processes) at once")
     p.add_argument(
         "--mode", choices=("embedded", "ray"), default="embedded", help="how the stack serves the models"

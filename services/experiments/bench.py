@@ -16,7 +16,7 @@ import numpy as np
 from services.common.types import Observation
 from services.sim.env import SimEnv
 from services.sim.experts import iter_demos
-from services.sim.tasks import DEFAULT_TASKS
+from services.sim.tasks import DEFAULT_TASKS, sim_task
 from services.worldmodel.sim import SimWorldModel
 
 
@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--size", type=int, default=128)
     p.add_argument("--demos", type=int, default=50, help="expert demos per task (ic 0..N-1)")
-    p.add_argument("--tasks", nargs="+", default=list(DEFAULT_TASKS))
+    p.add_argument("--tasks", nargs="+", default=list(DEFAULT_TASKS), type=sim_task)
     a = p.parse_args(argv)
     print(f"cores {os.cpu_count()}, load average {os.getloadavg()[0]:.2f}, size {a.size}")
     for task in a.tasks:

@@ -12,12 +12,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-from services.sim.tasks import DEFAULT_TASKS, DEMO_ICS, FRAME_STRIDE, ROLLOUT_ICS
+from services.sim.tasks import DEFAULT_TASKS, DEMO_ICS, FRAME_STRIDE, ROLLOUT_ICS, sim_task
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default="data/rollouts", help="output folder (appended to if it exists)")
-    p.add_argument("--tasks", nargs="*", default=list(DEFAULT_TASKS))
+    p.add_argument("--tasks", nargs="*", default=list(DEFAULT_TASKS), type=sim_task)
     p.add_argument(
         "--ics",
         nargs=2,

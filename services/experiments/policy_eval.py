@@ -11,11 +11,11 @@ import time
 from pathlib import Path
 from typing import Any
 
-from services.sim.tasks import DEFAULT_TASKS, EVAL_ICS
+from services.sim.tasks import DEFAULT_TASKS, EVAL_ICS, sim_task
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--tasks", nargs="*", default=list(DEFAULT_TASKS))
+    p.add_argument("--tasks", nargs="*", default=list(DEFAULT_TASKS), type=sim_task)
     p.add_argument(
         "--ics",
         nargs=2,

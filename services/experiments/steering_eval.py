@@ -28,11 +28,11 @@ from typing import Any
 from services.critic.named import is_critic_folder, parse_named
 from services.experiments.arms import Arm, parse_arm, parse_worldmodel, with_model_defaults
 from services.experiments.option_report import ARM_OPTIONS, parse_arm_set
-from services.sim.tasks import DEFAULT_TASKS, EVAL_ICS
+from services.sim.tasks import DEFAULT_TASKS, EVAL_ICS, sim_task
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--tasks", nargs="*", default=list(DEFAULT_TASKS))
+    p.add_argument("--tasks", nargs="*", default=list(DEFAULT_TASKS), type=sim_task)
     p.add_argument(
         "--ics",
         nargs=2,
@@ -100,9 +100,16 @@ def _arms(args: argparse.Namespace, settings: Any) -> dict[str, Arm]:
             if name in arms:
                 raise ValueError(f"arm {name!r} is given twice")
             arms[name] = Arm(critic, backend, path)
+    from services.worldmodel.factory import available_backends
+
+    known = available_backends()
     for name, arm in arms.items():
         if not is_critic_folder(arm.critic):
             raise ValueError(f"arm {name!r}: no critic at {arm.critic}")
+        if arm.worldmodel not in known:
+            raise ValueError(f"arm {name!r}: unknown world model backend {arm.worldmodel!r}; known: {known}")
+        if arm.worldmodel_path and not Path(arm.worldmodel_path).exists():
+            raise ValueError(f"arm {name!r}: no world model at {arm.worldmodel_path}")
     return arms
 
 

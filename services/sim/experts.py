@@ -17,7 +17,7 @@ from services.episodes.episode import Episode
 from services.episodes.store import EpisodeWriter
 from services.sim.env import SimEnv
 from services.sim.rollout import EpisodeRecorder
-from services.sim.tasks import DEFAULT_TASKS, DEMO_ICS, FRAME_STRIDE
+from services.sim.tasks import DEFAULT_TASKS, DEMO_ICS, FRAME_STRIDE, sim_task
 
 NOISE_SD = 0.1
 MAX_DEMO_STEPS = 200
@@ -114,7 +114,7 @@ def main(argv: list[str] | None = None) -> None:
 
     p = argparse.ArgumentParser(description="Write noisy scripted-expert demos (docs/dataset.md format).")
     p.add_argument("out_dir")
-    p.add_argument("--tasks", nargs="+", default=list(DEFAULT_TASKS))
+    p.add_argument("--tasks", nargs="+", default=list(DEFAULT_TASKS), type=sim_task)
     p.add_argument(
         "--ics", type=int, nargs=2, default=(DEMO_ICS.start, DEMO_ICS.stop), metavar=("START", "STOP")
     )

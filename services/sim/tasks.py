@@ -21,6 +21,7 @@ disjoint initial conditions.
 
 from __future__ import annotations
 
+import argparse
 import functools
 from dataclasses import dataclass
 
@@ -78,6 +79,16 @@ def describe(task: str) -> str:
     if task in TASK_DESCRIPTIONS:
         return TASK_DESCRIPTIONS[task]
     return task.rsplit("-v", 1)[0].replace("-", " ")
+
+
+def sim_task(name: str) -> str:
+    """``--tasks``' argparse type where the task is simulated: a Meta-World v3 environment, refused on the
+    command line before any episode starts (a worker would fail on it minutes in)."""
+    import metaworld
+
+    if name not in metaworld.ALL_V3_ENVIRONMENTS:
+        raise argparse.ArgumentTypeError(f"unknown task {name!r}: not a Meta-World v3 environment")
+    return name
 
 
 def split_ic(ic: int) -> tuple[int, int]:

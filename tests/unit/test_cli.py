@@ -67,3 +67,11 @@ def test_version(capsys):
     with pytest.raises(SystemExit) as e:
         main(["--version"])
     assert e.value.code == 0 and capsys.readouterr().out.startswith("robocritic ")
+
+
+@pytest.mark.parametrize("command", [["eval", "steering"], ["demo"], ["policy", "eval"], ["collect"]])
+def test_an_unknown_task_is_refused_on_the_command_line_before_any_episode(command, capsys):
+    with pytest.raises(SystemExit) as e:
+        main([*command, "--tasks", "push-v3", "nope-v3"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and "unknown task 'nope-v3'" in err and "Traceback" not in err

@@ -88,6 +88,24 @@ def test_an_arm_asking_for_the_learned_trigger_on_a_run_without_a_model_is_refus
     assert not list(tmp_path.iterdir())  # refused before any episode ran
 
 
+@pytest.mark.parametrize(
+    "argv, says",
+    [
+        (["--worldmodel", "nope"], "unknown world model backend 'nope'"),
+        (
+            ["--arm", "a=services/assets/critic@framepred:/nonexistent"],
+            "arm 'a': no world model at /nonexistent",
+        ),
+        (["--arm", "a=/nonexistent@sim"], "arm 'a': no critic at /nonexistent"),
+    ],
+)
+def test_a_bad_arm_is_refused_naming_it_before_any_episode(argv, says, capsys, tmp_path):
+    assert _run_eval([*argv, "--out", str(tmp_path)], []) == 2
+    err = capsys.readouterr().err
+    assert says in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert not list(tmp_path.iterdir())
+
+
 def test_a_worker_steers_with_the_trigger_model_its_arm_asks_for():
     from services.experiments import runner
     from services.experiments.runner import RunSpec

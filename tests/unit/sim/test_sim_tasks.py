@@ -32,3 +32,12 @@ def test_ic_selects_mt1_block_and_index():
     got = tasks.metaworld_task("push-v3", 53)
     assert got.data == expected.data
     assert tasks.metaworld_task("push-v3", 3).data != got.data
+
+
+def test_sim_task_takes_any_metaworld_v3_environment_and_refuses_others():
+    import argparse
+
+    assert tasks.sim_task("push-v3") == "push-v3" and tasks.sim_task("basketball-v3") == "basketball-v3"
+    for bad in ("nope-v3", "push-v2", ""):
+        with pytest.raises(argparse.ArgumentTypeError, match="not a Meta-World v3 environment"):
+            tasks.sim_task(bad)
