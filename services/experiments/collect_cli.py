@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from services.common.outputs import output_folder
 from services.sim.tasks import DEFAULT_TASKS, DEMO_ICS, FRAME_STRIDE, ROLLOUT_ICS, sim_task
 
 
@@ -55,6 +56,9 @@ def run(args: argparse.Namespace, settings: Any) -> int:
     from services.episodes.store import EpisodeStore
 
     out = Path(args.out)
+    if problem := output_folder(out, "--out"):
+        print(f"robocritic collect: {problem}", file=sys.stderr)
+        return 2
     t0 = time.monotonic()
     if args.demos:
         from services.sim.experts import collect_demos

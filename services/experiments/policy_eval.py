@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from services.common.outputs import output_folder
 from services.sim.tasks import DEFAULT_TASKS, EVAL_ICS, sim_task
 
 
@@ -176,5 +177,11 @@ def run(args: argparse.Namespace, settings: Any) -> int:
             f"robocritic policy eval: no policy checkpoint at {settings.policy.path} (policy.path)",
             file=sys.stderr,
         )
+        return 2
+    if len(range(*args.ics)) < 1 or args.seeds < 1:
+        print("robocritic policy eval: --ics must be a non-empty range and --seeds >= 1", file=sys.stderr)
+        return 2
+    if problem := output_folder(args.out, "--out"):
+        print(f"robocritic policy eval: {problem}", file=sys.stderr)
         return 2
     return evaluate_and_report(settings, args, args.out)

@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from services.common.outputs import output_folder
 from services.critic.named import is_critic_folder, parse_named
 from services.experiments.arms import Arm, parse_arm, parse_worldmodel, with_model_defaults
 from services.experiments.option_report import ARM_OPTIONS, parse_arm_set
@@ -355,6 +356,9 @@ def run(args: argparse.Namespace, settings: Any) -> int:
     ics = range(*args.ics)
     if len(ics) < 1 or args.seeds < 1:
         print(f"{err}: --ics must be a non-empty range and --seeds >= 1", file=sys.stderr)
+        return 2
+    if problem := output_folder(args.out, "--out"):
+        print(f"{err}: {problem}", file=sys.stderr)
         return 2
     result = evaluate(
         settings,

@@ -75,3 +75,21 @@ def test_an_unknown_task_is_refused_on_the_command_line_before_any_episode(comma
         main([*command, "--tasks", "push-v3", "nope-v3"])
     err = capsys.readouterr().err
     assert e.value.code == 2 and "unknown task 'nope-v3'" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    "argv, says",
+    [
+        (["policy", "eval", "--ics", "5", "3"], "--ics must be a non-empty range"),
+        (["policy", "eval", "--out", "UNMAKEABLE"], "--out: cannot make"),
+        (["collect", "--out", "UNMAKEABLE", "--ics", "0", "1"], "--out: cannot make"),
+        (["eval", "steering", "--out", "UNMAKEABLE"], "--out: cannot make"),
+        (["critic", "pairs", "--episodes", "MISSING"], "no episode folder at"),
+    ],
+)
+def test_a_bad_folder_or_range_is_one_line_before_any_episode(argv, says, capsys, tmp_path):
+    (tmp_path / "file").write_text("x")
+    paths = {"UNMAKEABLE": str(tmp_path / "file" / "out"), "MISSING": str(tmp_path / "nope")}
+    assert main([paths.get(a, a) for a in argv]) == 2
+    err = capsys.readouterr().err
+    assert says in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err

@@ -26,7 +26,11 @@ def run(args: argparse.Namespace, settings: Settings | None = None) -> int:
     from services.critic.training.splits import PairConfig, build_critic_data
     from services.episodes.store import EpisodeStore
 
-    store = EpisodeStore(args.episodes)
+    try:
+        store = EpisodeStore(args.episodes)
+    except FileNotFoundError:
+        print(f"critic pairs: no episode folder at {args.episodes} (--episodes)", file=sys.stderr)
+        return 2
     if len(store) == 0:
         print(f"critic pairs: no episodes in {args.episodes} (--episodes)", file=sys.stderr)
         return 2
