@@ -93,9 +93,8 @@ def conservative(pairwise: np.ndarray, winner: int, delta: float) -> tuple[int, 
     winner of a vote candidate 0 was not in cannot show it and candidate 0 is kept. ``delta`` 0 is off:
     the tournament's winner stands, even one that lost its own duel with candidate 0 (a vote cycle), as
     before the switch existed."""
-    margin = switch_margin(pairwise, winner)
-    unjudged = winner != 0 and not np.isfinite(pairwise[winner, 0])
-    kept = delta > 0 and winner != 0 and (margin < delta or unjudged)
+    margin = switch_margin(pairwise, winner)  # 0 for a winner never matched with candidate 0
+    kept = delta > 0 and winner != 0 and margin < delta
     return (0 if kept else winner), margin, kept
 
 
